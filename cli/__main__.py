@@ -1,0 +1,3 @@
+from vmnav.cli.main import main
+
+main()

@@ -1,0 +1,290 @@
+"""The `vmnav` command line: argument parsing, launching and progress; no algorithms.
+
+Every deliberate error (`VmnavError`) is printed as one line on stderr with a non-zero exit;
+heavy imports happen inside the commands so that `vmnav --help` stays fast.
+"""
+
+from __future__ import annotations
+
+import json
+import sys
+from pathlib import Path
+from typing import Annotated
+
+import typer
+from rich.console import Console
+from rich.table import Table
+from vmnav.shared import __version__
+from vmnav.shared.errors import VmnavError
+
+app = typer.Typer(
+    name="vmnav",
+    help="Planning under uncertainty for AUVs using virtual maps: run, record, replay.",
+    no_args_is_help=True,
+    rich_markup_mode="rich",
+    pretty_exceptions_enable=False,
+    context_settings={"help_option_names": ["-h", "--help"]},
+)
+bench_app = typer.Typer(help="Benchmarks: medians over repeated runs.", no_args_is_help=True)
+app.add_typer(bench_app, name="bench", rich_help_panel="Measure")
+
+console = Console(stderr=True)
+out = Console()
+
+RUNNER_HELP = "zenoh: one process per service over Zenoh; inproc: all in this process"
+
+
+def _version(value: bool) -> None:
+    if value:
+        print(f"vmnav {__version__}")
+        raise typer.Exit()
+
+
+@app.callback()
+def _root(
+    version: Annotated[bool, typer.Option("--version", callback=_version, is_eager=True,
+                                          help="Show the version and exit.")] = False,
+) -> None:
+    pass
+
+
+def _check_runner(value: str) -> str:
+    from vmnav.shared.runs import RUNNERS
+
+    if value not in RUNNERS:
+        raise typer.BadParameter(f"choose one of {', '.join(RUNNERS)}")
+    return value
+
+
+def _check_speed(value: float) -> float:
+    if value <= 0:
+        raise typer.BadParameter("must be > 0 (use --fast for no pacing)")
+    return value
+
+
+# ---------------------------------------------------------------------------------------------
+# Runs
+
+
+@app.command(rich_help_panel="Run")
+def demo(
+    runner: Annotated[str, typer.Option(callback=_check_runner, help=RUNNER_HELP)] = "zenoh",
+    seed: Annotated[int, typer.Option(min=0, help="master seed")] = 0,
+    record: Annotated[Path | None, typer.Option(help="MCAP file to write "
+                                                "[default: recordings/demo-<seed>.mcap]")] = None,
+    max_sim_time: Annotated[float, typer.Option(min=0.1, help="simulated seconds at most")] = 60.0,
+    config: Annotated[Path | None, typer.Option(help="TOML or JSON config file")] = None,
+    json_out: Annotated[bool, typer.Option("--json", help="print a JSON summary last")] = False,
+) -> None:
+    """Drive the toy plant to its target with the toy controller, recorded: the foundation's demo
+    of the bus, the runners and the recorder (the real mission arrives with the planner)."""
+    from vmnav.shared.config import load_config
+    from vmnav.shared.recording import inspect as inspect_recording
+    from vmnav.shared.recording import payload_digest
+    from vmnav.shared.wiring import graph
+
+    cfg = load_config(config, run={"seed": seed, "max_sim_time_s": max_sim_time})
+    record = record or Path("recordings") / f"demo-{seed}.mcap"
+    result = _run_with_progress("toy", graph("toy"), cfg, runner, record)
+    info = inspect_recording(record)
+    status = result.status
+    summary = {
+        "graph": "toy",
+        "runner": runner,
+        "seed": seed,
+        "reached": bool(status and status.state == "reached"),
+        "sim_time_s": result.end_ns / 1e9,
+        "distance_m": status.distance_m if status else 0.0,
+        "messages": info.messages,
+        "digest": payload_digest(record),
+        "recording": str(record),
+    }
+    state = status.state if status else "no status"
+    console.print(f"[bold]{state}[/] after {summary['sim_time_s']:.1f} s simulated, "
+                  f"{summary['distance_m']:.1f} m travelled; {info.messages} messages in {record}")
+    if json_out:
+        print(json.dumps(summary))
+
+
+def _run_with_progress(graph_name, services, cfg, runner, record):  # type: ignore[no-untyped-def]
+    from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn
+    from vmnav.shared.runs import launch
+
+    total = cfg.run.max_sim_time_s
+    with Progress(TextColumn("[bold]{task.description}"), BarColumn(),
+                  TextColumn("{task.completed:.1f}/{task.total:.0f} s sim"),
+                  TextColumn("{task.fields[status]}"), TimeElapsedColumn(),
+                  console=console, transient=True) as bar:
+        task = bar.add_task(f"{graph_name} ({runner})", total=total, status="")
+
+        def on_tick(t_ns: int, status) -> None:  # type: ignore[no-untyped-def]
+            if (t_ns // cfg.run.tick_ns) % 10 == 0:
+                text = (f"{status.state}, {status.distance_m:.1f} m, "
+                        f"{status.distance_to_goal_m:.1f} m to go") if status else ""
+                bar.update(task, completed=min(t_ns / 1e9, total), status=text)
+
+        return launch(graph_name, services, cfg, runner, record, on_tick)
+
+
+@app.command(rich_help_panel="Run")
+def service(
+    name: Annotated[str, typer.Argument(help="the service to run, e.g. recorder")],
+    namespace: Annotated[str, typer.Option(help="the run id to join")] = "default",
+    zenoh_config: Annotated[Path | None, typer.Option(help="Zenoh JSON5 config file")] = None,
+    connect: Annotated[list[str] | None, typer.Option(help="Zenoh endpoint to connect to")] = None,
+    manifest_timeout: Annotated[float, typer.Option(help="seconds to wait for the run")] = 60.0,
+) -> None:
+    """Run one service as its own process, joining run NAMESPACE over Zenoh (the launcher of a
+    Zenoh run starts these itself)."""
+    from vmnav.shared.wiring import spec
+    from vmnav.shared.zenoh_runner import serve
+
+    spec(name)  # an unknown service is a clear error before any network work
+    raise typer.Exit(serve(name, namespace, connect or [], zenoh_config, manifest_timeout))
+
+
+# ---------------------------------------------------------------------------------------------
+# Recordings
+
+
+FileArg = Annotated[Path, typer.Argument(help="an MCAP recording")]
+
+
+@app.command(rich_help_panel="Recordings")
+def inspect(
+    file: FileArg,
+    json_out: Annotated[bool, typer.Option("--json", help="print JSON")] = False,
+    allow_truncated: Annotated[bool, typer.Option(help="report the readable part of a file "
+                                                  "cut short instead of failing")] = False,
+) -> None:
+    """Topics, schemas, message counts, rates, simulated duration and metadata of a recording."""
+    from vmnav.shared.recording import inspect as inspect_recording
+
+    info = inspect_recording(file, allow_truncated)
+    if json_out:
+        print(json.dumps(info.to_json()))
+        return
+    head = f"{file}: {info.messages} messages over {info.duration_s:.2f} s simulated"
+    out.print(head + (" [red](truncated)[/]" if info.truncated else ""))
+    table = Table("topic", "publisher", "schema", "encoding", "count", "rate Hz")
+    for c in info.channels:
+        table.add_row(c.topic, c.publisher, c.schema_name, c.message_encoding, str(c.count),
+                      f"{c.rate_hz:.2f}")
+    out.print(table)
+    for name, data in info.metadata.items():
+        shown = {k: (v if len(v) < 80 else v[:77] + "...") for k, v in data.items()}
+        out.print(f"[bold]{name}[/] {shown}")
+
+
+@app.command(rich_help_panel="Recordings")
+def digest(
+    file: FileArg,
+    include_timing: Annotated[bool, typer.Option(help="include wall-clock timing topics")] = False,
+) -> None:
+    """SHA-256 of a recording's payloads (stamp order): equal digests, identical runs."""
+    from vmnav.shared.recording import payload_digest
+
+    print(payload_digest(file, include_timing))
+
+
+def _zenoh_session(mode: str, listen: list[str], connect: list[str],
+                   zenoh_config: Path | None):  # type: ignore[no-untyped-def]
+    from vmnav.shared.zenoh_runner import open_session, session_config
+
+    return open_session(session_config(mode, listen, connect, zenoh_config))
+
+
+DEFAULT_ENDPOINT = "tcp/127.0.0.1:7447"
+
+
+@app.command(rich_help_panel="Recordings")
+def replay(
+    file: FileArg,
+    speed: Annotated[float, typer.Option(callback=_check_speed,
+                                         help="simulated seconds per wall second")] = 1.0,
+    fast: Annotated[bool, typer.Option(help="publish as fast as the bus takes it")] = False,
+    namespace: Annotated[str | None, typer.Option(help="run id to publish under "
+                                                  "[default: the recording's]")] = None,
+    connect: Annotated[list[str] | None, typer.Option(help="Zenoh endpoint to connect to "
+                                                      f"[default: {DEFAULT_ENDPOINT}]")] = None,
+    zenoh_config: Annotated[Path | None, typer.Option(help="Zenoh JSON5 config file")] = None,
+    wait: Annotated[float, typer.Option(help="seconds to wait for a subscriber")] = 10.0,
+) -> None:
+    """Republish a recording on Zenoh in stamp order."""
+    from rich.progress import Progress
+    from vmnav.shared.recording import inspect as inspect_recording
+    from vmnav.shared.replay import recorded_namespace
+    from vmnav.shared.replay import replay as do_replay
+
+    info = inspect_recording(file)  # a bad file fails here, before any network work
+    ns = namespace or recorded_namespace(file)
+    connect = connect or ([] if zenoh_config else [DEFAULT_ENDPOINT])
+    session = _zenoh_session("peer", ["tcp/127.0.0.1:0"], connect, zenoh_config)
+    try:
+        with Progress(console=console, transient=True) as bar:
+            task = bar.add_task(f"replay {file.name}", total=info.messages)
+            n = do_replay(file, session, ns, None if fast else speed, wait,
+                          lambda i, total: bar.update(task, completed=i))
+    finally:
+        session.close()
+    console.print(f"replayed {n} messages under vmnav/{ns}/")
+
+
+@app.command(rich_help_panel="Recordings")
+def record(
+    namespace: Annotated[str, typer.Option(help="run id to record")],
+    out_file: Annotated[Path, typer.Option("--out", help="MCAP file to write")],
+    listen: Annotated[list[str] | None, typer.Option(help="endpoint to listen on as a router "
+                                                     f"[default: {DEFAULT_ENDPOINT}]")] = None,
+    connect: Annotated[list[str] | None, typer.Option(help="endpoint to connect to instead")]
+    = None,
+    zenoh_config: Annotated[Path | None, typer.Option(help="Zenoh JSON5 config file")] = None,
+    idle_timeout: Annotated[float | None, typer.Option(help="stop after this many seconds "
+                                                       "without a message")] = None,
+) -> None:
+    """Record everything published under a namespace (a replay, a run you did not launch) until
+    the stream ends or Ctrl-C."""
+    import signal
+    import threading
+
+    from vmnav.shared.replay import record_namespace
+
+    stop = threading.Event()
+    signal.signal(signal.SIGINT, lambda *_: stop.set())
+    signal.signal(signal.SIGTERM, lambda *_: stop.set())
+    if connect:
+        session = _zenoh_session("peer", ["tcp/127.0.0.1:0"], connect, zenoh_config)
+    else:
+        session = _zenoh_session("router", listen or [DEFAULT_ENDPOINT], [], zenoh_config)
+    try:
+        n = record_namespace(session, namespace, out_file, stop, idle_timeout_s=idle_timeout)
+    finally:
+        session.close()
+    console.print(f"recorded {n} messages to {out_file}")
+
+
+@bench_app.command("bus")
+def bench_bus(
+    ticks: Annotated[int, typer.Option(min=10, help="ticks per lockstep run")] = 1000,
+    repeats: Annotated[int, typer.Option(min=1, help="repeated runs per figure")] = 5,
+    messages: Annotated[int, typer.Option(min=10, help="messages per throughput run")] = 2000,
+    json_out: Annotated[bool, typer.Option("--json", help="print JSON")] = False,
+) -> None:
+    """Lockstep ticks/s with 6 services under both runners; publish -> receive throughput for
+    1 KB and 100 KB payloads between two processes."""
+    from vmnav.cli.bench import bench_bus as run_bench
+
+    results = run_bench(ticks, repeats, messages, console)
+    if json_out:
+        print(json.dumps(results))
+
+
+def main() -> None:
+    try:
+        app()
+    except VmnavError as exc:
+        console.print(f"[red]error:[/] {exc}", highlight=False, soft_wrap=True)
+        sys.exit(1)
+    except KeyboardInterrupt:
+        console.print("interrupted")
+        sys.exit(130)

@@ -1,0 +1,1 @@
+"""Recorder service: writes everything a run publishes to MCAP."""

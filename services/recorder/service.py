@@ -1,0 +1,16 @@
+"""Binds the recorder core to a run: where to write, with which metadata and chunking."""
+
+from __future__ import annotations
+
+from vmnav.services.recorder.core import Recorder
+from vmnav.shared.errors import ConfigError
+from vmnav.shared.recording import RecordingWriter
+from vmnav.shared.wiring import RunContext
+
+
+def make(name: str, ctx: RunContext) -> Recorder:
+    if ctx.recording is None:
+        raise ConfigError("the recorder needs a recording path (--record FILE)")
+    cfg = ctx.config.recorder
+    writer = RecordingWriter(ctx.recording, ctx.metadata, cfg.chunk_size_bytes, cfg.compression)
+    return Recorder(name, writer)

@@ -1,0 +1,474 @@
+"""Typed messages for every topic of DESIGN.md, each with its schema beside it.
+
+Two kinds of message:
+
+* `JsonMessage` subclasses are frozen pydantic models. Their schema is JSON Schema generated from
+  the model, their encoding JSON (`model_dump_json`, fields in declaration order, so the bytes are
+  a pure function of the values). Bytes fields are base64 strings with `contentEncoding: base64`, as
+  Foxglove expects.
+* `ProtoMessage` subclasses are dataclasses that convert to one of Foxglove's well-known protobuf
+  schemas (`foxglove.Grid`, `foxglove.PointCloud`, ...), so Foxglove shows them with no hand work.
+  Their schema is the FileDescriptorSet of that protobuf message; encoding is deterministic
+  protobuf serialization.
+
+Units are in field names (`_m`, `_mps`, `_rad`, `_ns`); frames are `map` (ENU, yaw counter-clockwise
+from +x) and `base_link` (x forward, y left).
+"""
+
+from __future__ import annotations
+
+import base64
+import json
+from dataclasses import dataclass, field
+from functools import cache
+from typing import Annotated, Any, ClassVar, Literal, NamedTuple, Self
+
+import numpy as np
+from foxglove_schemas_protobuf.Grid_pb2 import Grid
+from foxglove_schemas_protobuf.PackedElementField_pb2 import PackedElementField
+from foxglove_schemas_protobuf.PointCloud_pb2 import PointCloud
+from mcap_protobuf.schema import build_file_descriptor_set
+from pydantic import BaseModel, BeforeValidator, ConfigDict, PlainSerializer, WithJsonSchema
+from vmnav.shared.errors import VmnavError
+
+JSON = "json"
+PROTOBUF = "protobuf"
+JSONSCHEMA = "jsonschema"
+
+
+class MessageError(VmnavError):
+    """A payload does not decode as the message its topic carries."""
+
+
+class Schema(NamedTuple):
+    """What an MCAP channel needs to describe its messages to a generic reader."""
+
+    name: str
+    encoding: str  # MCAP schema encoding: "jsonschema" or "protobuf"
+    data: bytes
+    message_encoding: str  # MCAP message encoding: "json" or "protobuf"
+
+
+def _b64decode(value: Any) -> Any:
+    return base64.b64decode(value) if isinstance(value, str) else value
+
+
+B64Bytes = Annotated[
+    bytes,
+    BeforeValidator(_b64decode),
+    PlainSerializer(lambda b: base64.b64encode(b).decode("ascii"), return_type=str),
+    WithJsonSchema({"type": "string", "contentEncoding": "base64"}),
+]
+"""Raw bytes carried in JSON as base64, the way Foxglove's JSON decoder reads `bytes`."""
+
+
+class JsonMessage(BaseModel):
+    """A message encoded as JSON and described by JSON Schema."""
+
+    model_config = ConfigDict(frozen=True, extra="forbid", ser_json_inf_nan="strings")
+    SCHEMA_NAME: ClassVar[str]
+
+    @classmethod
+    def schema(cls) -> Schema:
+        return _json_schema(cls)
+
+    def encode(self) -> bytes:
+        return self.model_dump_json().encode()
+
+    @classmethod
+    def decode(cls, data: bytes) -> Self:
+        try:
+            return cls.model_validate_json(data)
+        except ValueError as exc:
+            raise MessageError(f"payload is not a valid {cls.SCHEMA_NAME}: {exc}") from exc
+
+
+@cache
+def _json_schema(cls: type[JsonMessage]) -> Schema:
+    body = cls.model_json_schema()
+    body["title"] = cls.SCHEMA_NAME
+    data = json.dumps(body, sort_keys=True, separators=(",", ":")).encode()
+    return Schema(cls.SCHEMA_NAME, JSONSCHEMA, data, JSON)
+
+
+class ProtoMessage:
+    """A message carried as one of Foxglove's well-known protobuf schemas."""
+
+    PROTO: ClassVar[Any]
+
+    @classmethod
+    def schema(cls) -> Schema:
+        return _proto_schema(cls.PROTO)
+
+    def to_proto(self) -> Any:
+        raise NotImplementedError
+
+    @classmethod
+    def from_proto(cls, proto: Any) -> Self:
+        raise NotImplementedError
+
+    def encode(self) -> bytes:
+        return self.to_proto().SerializeToString(deterministic=True)
+
+    @classmethod
+    def decode(cls, data: bytes) -> Self:
+        proto = cls.PROTO()
+        try:
+            proto.ParseFromString(data)
+        except Exception as exc:  # protobuf raises DecodeError, a bare Exception subclass
+            raise MessageError(f"payload is not a valid {cls.PROTO.DESCRIPTOR.full_name}") from exc
+        return cls.from_proto(proto)
+
+
+@cache
+def _proto_schema(proto_cls: Any) -> Schema:
+    fds = build_file_descriptor_set(proto_cls).SerializeToString(deterministic=True)
+    return Schema(proto_cls.DESCRIPTOR.full_name, PROTOBUF, fds, PROTOBUF)
+
+
+Vec3 = tuple[float, float, float]
+Mat3 = tuple[float, float, float, float, float, float, float, float, float]  # row-major 3x3
+
+
+# ---------------------------------------------------------------------------------------------
+# Sim and sensors
+
+
+class Clock(JsonMessage):
+    """Tick time of the lockstep clock master."""
+
+    SCHEMA_NAME: ClassVar[str] = "vmnav.Clock"
+    t_ns: int
+
+
+class Truth(JsonMessage):
+    """Ground-truth pose in `map` and body-frame velocity. Never an input to SLAM."""
+
+    SCHEMA_NAME: ClassVar[str] = "vmnav.Truth"
+    x_m: float
+    y_m: float
+    yaw_rad: float
+    u_mps: float  # surge
+    v_mps: float  # sway
+    r_radps: float  # yaw rate
+
+
+class DvlSample(JsonMessage):
+    """Doppler velocity log: body-frame velocity over ground."""
+
+    SCHEMA_NAME: ClassVar[str] = "vmnav.DvlSample"
+    u_mps: float
+    v_mps: float
+
+
+class ImuSample(JsonMessage):
+    """Heading (yaw in `map`) and yaw rate from the IMU / AHRS."""
+
+    SCHEMA_NAME: ClassVar[str] = "vmnav.ImuSample"
+    yaw_rad: float
+    yaw_rate_radps: float
+
+
+class SonarImage(JsonMessage):
+    """Polar intensity image of a forward-looking imaging sonar.
+
+    `image` holds `n_bins * n_beams` uint8 intensities, row-major: row i is range bin i
+    (range_min_m + (i + 0.5) * bin size), column j is beam j with bearing `bearings_rad[j]`
+    (counter-clockwise from the bow, so positive bearings look to port).
+    """
+
+    SCHEMA_NAME: ClassVar[str] = "vmnav.SonarImage"
+    range_min_m: float
+    range_max_m: float
+    n_bins: int
+    n_beams: int
+    bearings_rad: tuple[float, ...]
+    image: B64Bytes
+
+    def as_array(self) -> np.ndarray:
+        return np.frombuffer(self.image, dtype=np.uint8).reshape(self.n_bins, self.n_beams)
+
+
+# ---------------------------------------------------------------------------------------------
+# Control
+
+
+class Thrust(JsonMessage):
+    """Generalized forces on the vehicle in `base_link`."""
+
+    SCHEMA_NAME: ClassVar[str] = "vmnav.Thrust"
+    surge_n: float
+    sway_n: float
+    yaw_nm: float
+
+
+class Setpoint(JsonMessage):
+    """Velocity set-point from guidance to the velocity controllers."""
+
+    SCHEMA_NAME: ClassVar[str] = "vmnav.Setpoint"
+    surge_mps: float
+    sway_mps: float
+    yaw_rate_radps: float
+
+
+# ---------------------------------------------------------------------------------------------
+# SLAM
+
+
+class PoseEstimate(JsonMessage):
+    """Current pose estimate in `map` with its 3x3 marginal covariance (x, y, yaw), row-major."""
+
+    SCHEMA_NAME: ClassVar[str] = "vmnav.PoseEstimate"
+    x_m: float
+    y_m: float
+    yaw_rad: float
+    covariance: Mat3
+
+
+class Factor(JsonMessage):
+    """One factor of the SLAM graph: enough to rebuild it exactly in GTSAM.
+
+    kind: "prior" (one key), "odometry", "icp" (sequential scan match) or "loop" (two keys).
+    measurement: (x, y, yaw) of the prior pose, or of the relative pose key[0] -> key[1].
+    covariance: row-major 3x3 noise covariance of the measurement.
+    """
+
+    SCHEMA_NAME: ClassVar[str] = "vmnav.Factor"
+    kind: Literal["prior", "odometry", "icp", "loop"]
+    keys: tuple[int, ...]
+    measurement: Vec3
+    covariance: Mat3
+    robust: str = ""  # "" for Gaussian, else the robust kernel, e.g. "cauchy:1.0"
+
+
+class PoseGraph(JsonMessage):
+    """All keyframes (key, stamp, pose in `map`, marginal covariance) and every factor."""
+
+    SCHEMA_NAME: ClassVar[str] = "vmnav.PoseGraph"
+    keys: tuple[int, ...]
+    stamps_ns: tuple[int, ...]
+    poses: tuple[Vec3, ...]
+    covariances: tuple[Mat3, ...]
+    factors: tuple[Factor, ...]
+
+
+def _packed_fields(names: tuple[str, ...], numeric_type: int, size: int) -> list[Any]:
+    return [
+        PackedElementField(name=n, offset=i * size, type=numeric_type) for i, n in enumerate(names)
+    ]
+
+
+def _pose_xy_yaw(proto_pose: Any, x: float, y: float, yaw: float) -> None:
+    proto_pose.position.x, proto_pose.position.y, proto_pose.position.z = x, y, 0.0
+    proto_pose.orientation.z = float(np.sin(yaw / 2.0))
+    proto_pose.orientation.w = float(np.cos(yaw / 2.0))
+
+
+def _yaw_of(proto_pose: Any) -> float:
+    q = proto_pose.orientation
+    return float(2.0 * np.arctan2(q.z, q.w)) if (q.z or q.w) else 0.0
+
+
+def _set_stamp(proto: Any, stamp_ns: int) -> None:
+    proto.timestamp.seconds, proto.timestamp.nanos = divmod(stamp_ns, 1_000_000_000)
+
+
+def _stamp_of(proto: Any) -> int:
+    return proto.timestamp.seconds * 1_000_000_000 + proto.timestamp.nanos
+
+
+@dataclass(frozen=True, eq=False)
+class KeyframeScan(ProtoMessage):
+    """A keyframe's sonar feature points (x, y in the keyframe's frame) as a Foxglove PointCloud.
+
+    The cloud's pose is the keyframe pose in `map` at publication, so Foxglove draws it in place.
+    Each point carries the keyframe key, so the cloud names its keyframe without a side channel.
+    """
+
+    PROTO: ClassVar[Any] = PointCloud
+    stamp_ns: int
+    key: int
+    pose: Vec3
+    points_xy: np.ndarray  # (N, 2) float32, metres, keyframe frame
+    intensity: np.ndarray = field(default_factory=lambda: np.zeros(0, np.float32))  # (N,)
+
+    _FIELDS: ClassVar[tuple[str, ...]] = ("x", "y", "intensity")
+
+    def to_proto(self) -> Any:
+        pts = np.asarray(self.points_xy, dtype=np.float32).reshape(-1, 2)
+        inten = np.asarray(self.intensity, dtype=np.float32)
+        if inten.size == 0:
+            inten = np.zeros(len(pts), np.float32)
+        rec = np.zeros(len(pts), dtype=[("x", "<f4"), ("y", "<f4"), ("i", "<f4"), ("k", "<u4")])
+        rec["x"], rec["y"], rec["i"], rec["k"] = pts[:, 0], pts[:, 1], inten, self.key
+        msg = PointCloud(frame_id="map", point_stride=16, data=rec.tobytes())
+        _set_stamp(msg, self.stamp_ns)
+        _pose_xy_yaw(msg.pose, *self.pose)
+        msg.fields.extend(_packed_fields(self._FIELDS, PackedElementField.FLOAT32, 4))
+        msg.fields.append(PackedElementField(name="key", offset=12, type=PackedElementField.UINT32))
+        return msg
+
+    @classmethod
+    def from_proto(cls, proto: Any) -> Self:
+        rec = np.frombuffer(
+            proto.data, dtype=[("x", "<f4"), ("y", "<f4"), ("i", "<f4"), ("k", "<u4")]
+        )
+        key = int(rec["k"][0]) if len(rec) else -1
+        pose = (proto.pose.position.x, proto.pose.position.y, _yaw_of(proto.pose))
+        pts = np.stack([rec["x"], rec["y"]], axis=1).astype(np.float32)
+        return cls(_stamp_of(proto), key, pose, pts, rec["i"].astype(np.float32))
+
+
+@dataclass(frozen=True, eq=False)
+class OccupancyGrid(ProtoMessage):
+    """Log-odds occupancy grid in `map` as a Foxglove Grid (field `log_odds`, float32).
+
+    Cell (row i, column j) covers x in origin_x + [j, j+1) * resolution, y likewise with i.
+    """
+
+    PROTO: ClassVar[Any] = Grid
+    stamp_ns: int
+    origin_xy: tuple[float, float]
+    resolution_m: float
+    log_odds: np.ndarray  # (rows, cols) float32
+
+    def to_proto(self) -> Any:
+        grid = np.ascontiguousarray(self.log_odds, dtype="<f4")
+        rows, cols = grid.shape
+        msg = Grid(frame_id="map", column_count=cols, cell_size=_vec2(self.resolution_m),
+                   cell_stride=4, row_stride=4 * cols, data=grid.tobytes())
+        _set_stamp(msg, self.stamp_ns)
+        _pose_xy_yaw(msg.pose, self.origin_xy[0], self.origin_xy[1], 0.0)
+        msg.fields.extend(_packed_fields(("log_odds",), PackedElementField.FLOAT32, 4))
+        return msg
+
+    @classmethod
+    def from_proto(cls, proto: Any) -> Self:
+        cols = proto.column_count
+        data = np.frombuffer(proto.data, dtype="<f4")
+        grid = data.reshape(-1, cols) if cols else data.reshape(0, 0)
+        origin = (proto.pose.position.x, proto.pose.position.y)
+        return cls(_stamp_of(proto), origin, proto.cell_size.x, grid.copy())
+
+
+def _vec2(size: float) -> Any:
+    from foxglove_schemas_protobuf.Vector2_pb2 import Vector2
+
+    return Vector2(x=size, y=size)
+
+
+@dataclass(frozen=True, eq=False)
+class VirtualMap(ProtoMessage):
+    """The virtual map: per 2 m cell the 2x2 position covariance and its log determinant.
+
+    A Foxglove Grid with float64 fields `xx`, `xy`, `yy`, `logdet` (colour it by `logdet`).
+    Rows run along +y from origin_xy, columns along +x.
+    """
+
+    PROTO: ClassVar[Any] = Grid
+    stamp_ns: int
+    origin_xy: tuple[float, float]
+    resolution_m: float
+    cov_xx: np.ndarray  # (rows, cols) float64, m^2
+    cov_xy: np.ndarray
+    cov_yy: np.ndarray
+
+    _FIELDS: ClassVar[tuple[str, ...]] = ("xx", "xy", "yy", "logdet")
+
+    @property
+    def logdet(self) -> np.ndarray:
+        return np.log(self.cov_xx * self.cov_yy - self.cov_xy**2)
+
+    def to_proto(self) -> Any:
+        rows, cols = np.shape(self.cov_xx)
+        cells = np.stack([self.cov_xx, self.cov_xy, self.cov_yy, self.logdet], axis=-1)
+        cells = np.ascontiguousarray(cells, dtype="<f8")
+        msg = Grid(frame_id="map", column_count=cols, cell_size=_vec2(self.resolution_m),
+                   cell_stride=32, row_stride=32 * cols, data=cells.tobytes())
+        _set_stamp(msg, self.stamp_ns)
+        _pose_xy_yaw(msg.pose, self.origin_xy[0], self.origin_xy[1], 0.0)
+        msg.fields.extend(_packed_fields(self._FIELDS, PackedElementField.FLOAT64, 8))
+        return msg
+
+    @classmethod
+    def from_proto(cls, proto: Any) -> Self:
+        cols = proto.column_count
+        cells = np.frombuffer(proto.data, dtype="<f8").reshape(-1, cols, 4)
+        origin = (proto.pose.position.x, proto.pose.position.y)
+        xx, xy, yy = (cells[..., i].copy() for i in range(3))
+        return cls(_stamp_of(proto), origin, proto.cell_size.x, xx, xy, yy)
+
+
+# ---------------------------------------------------------------------------------------------
+# Mission and planner
+
+
+class Goal(JsonMessage):
+    """Mission goal in `map`."""
+
+    SCHEMA_NAME: ClassVar[str] = "vmnav.Goal"
+    x_m: float
+    y_m: float
+    tolerance_m: float
+
+
+class Candidate(JsonMessage):
+    """One candidate path of a replan with its utility terms (paper Eq. 7)."""
+
+    SCHEMA_NAME: ClassVar[str] = "vmnav.Candidate"
+    kind: Literal["sd", "pr"]
+    waypoint: tuple[float, float]
+    heading_rad: float
+    path: tuple[tuple[float, float], ...]
+    uncertainty: float  # sum of log det Sigma_v over crossed virtual-map cells
+    length_m: float
+    utility: float
+
+
+class Candidates(JsonMessage):
+    """Every candidate of one replan."""
+
+    SCHEMA_NAME: ClassVar[str] = "vmnav.Candidates"
+    replan: int
+    strategy: str
+    candidates: tuple[Candidate, ...]
+
+
+class PlannedPath(JsonMessage):
+    """The chosen path of one replan, in `map`."""
+
+    SCHEMA_NAME: ClassVar[str] = "vmnav.PlannedPath"
+    replan: int
+    kind: Literal["sd", "pr", "route"]
+    waypoint: tuple[float, float]
+    path: tuple[tuple[float, float], ...]
+
+
+class MissionStatus(JsonMessage):
+    """The supervisor's view of the mission, every tick."""
+
+    SCHEMA_NAME: ClassVar[str] = "vmnav.MissionStatus"
+    state: Literal["starting", "running", "reached", "failed"]
+    distance_m: float
+    distance_to_goal_m: float
+    reason: str = ""
+
+    @property
+    def terminal(self) -> bool:
+        return self.state in ("reached", "failed")
+
+
+class Timing(JsonMessage):
+    """Wall-clock seconds of one expensive step. The only payload that is not deterministic."""
+
+    SCHEMA_NAME: ClassVar[str] = "vmnav.Timing"
+    name: str
+    wall_s: float
+
+
+class Blob(JsonMessage):
+    """Opaque bytes, for bus benchmarks and tests."""
+
+    SCHEMA_NAME: ClassVar[str] = "vmnav.Blob"
+    index: int
+    data: B64Bytes

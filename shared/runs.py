@@ -1,0 +1,96 @@
+"""Starting a run: its id, the metadata its recording carries, and the choice of runner."""
+
+from __future__ import annotations
+
+import json
+import platform
+import secrets
+import subprocess
+import sys
+from importlib.metadata import PackageNotFoundError, version
+from pathlib import Path
+
+from vmnav.shared import __version__
+from vmnav.shared.config import VmnavConfig
+from vmnav.shared.errors import ConfigError
+from vmnav.shared.lockstep import RunResult, TickCallback, run_inproc
+from vmnav.shared.wiring import RunContext
+
+RUNNERS = ("zenoh", "inproc")
+_PACKAGES = ("eclipse-zenoh", "mcap", "protobuf", "numpy", "scipy", "pydantic", "gtsam",
+             "open3d-cpu", "kiss-icp", "scikit-learn", "ompl", "filterpy")
+
+
+def new_run_id(prefix: str) -> str:
+    """A run id: unique per launch, so two runs on one machine never share a namespace."""
+    return f"{prefix}-{secrets.token_hex(4)}"
+
+
+def package_versions() -> dict[str, str]:
+    out = {"vmnav": __version__, "python": platform.python_version()}
+    for name in _PACKAGES:
+        try:
+            out[name] = version(name)
+        except PackageNotFoundError:
+            out[name] = "not installed"
+    return out
+
+
+def git_revision() -> str:
+    src = Path(__file__).resolve().parent
+    try:
+        rev = subprocess.run(["git", "-C", str(src), "rev-parse", "HEAD"], capture_output=True,
+                             text=True, timeout=5, check=True).stdout.strip()
+        dirty = subprocess.run(
+            ["git", "-C", str(src), "status", "--porcelain", "--untracked-files=no"],
+            capture_output=True, text=True, timeout=5,
+        ).stdout.strip()
+        return rev + ("-dirty" if dirty else "")
+    except (OSError, subprocess.SubprocessError):
+        return "unknown"
+
+
+def run_metadata(
+    config: VmnavConfig, runner: str, graph: str, run_id: str
+) -> dict[str, dict[str, str]]:
+    """MCAP metadata records: how to reproduce the run."""
+    return {
+        "vmnav.run": {
+            "run_id": run_id,
+            "graph": graph,
+            "runner": runner,
+            "seed": str(config.run.seed),
+            "command": " ".join(["vmnav", *sys.argv[1:]]),
+        },
+        "vmnav.config": {"json": config.to_json()},
+        "vmnav.versions": package_versions(),
+        "vmnav.git": {"revision": git_revision()},
+    }
+
+
+def launch(
+    graph: str,
+    services: tuple[str, ...],
+    config: VmnavConfig,
+    runner: str,
+    recording: Path | None,
+    on_tick: TickCallback | None = None,
+    run_id: str | None = None,
+) -> RunResult:
+    """Run `services` under `runner` ("zenoh" or "inproc"), recording to `recording`."""
+    if runner not in RUNNERS:
+        raise ConfigError(f"unknown runner {runner!r}; choose one of {', '.join(RUNNERS)}")
+    run_id = run_id or new_run_id(graph)
+    ctx = RunContext(run_id, config, services, recording,
+                     run_metadata(config, runner, graph, run_id))
+    if runner == "inproc":
+        return run_inproc(ctx, on_tick)
+    from vmnav.shared.zenoh_runner import run_zenoh
+
+    return run_zenoh(ctx, on_tick)
+
+
+def dumps_result(result: RunResult) -> str:
+    return json.dumps({"end_s": result.end_ns / 1e9, "ticks": result.ticks,
+                       "stop": result.stop_reason,
+                       "status": result.status.model_dump() if result.status else None})
