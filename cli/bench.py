@@ -1,1 +1,110 @@
-"""Benchmarks (placeholder until written)."""
+"""`vmnav bench bus`: lockstep tick rate under both runners and Zenoh publish -> receive throughput.
+
+Figures are medians over repeated runs; wall time is measured here only, never asserted in tests.
+"""
+
+from __future__ import annotations
+
+import queue
+import statistics
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+from typing import Any
+
+from rich.console import Console
+from rich.table import Table
+
+from vmnav.shared.config import load_config
+from vmnav.shared.runs import launch
+from vmnav.shared.wiring import graph
+
+
+def lockstep_ticks_per_s(runner: str, ticks: int, workdir: Path) -> float:
+    """Ticks per wall second of the 6-service bench graph, start-up excluded."""
+    cfg = load_config(
+        run={"max_sim_time_s": ticks / 10.0, "tick_hz": 10.0},
+        toy={"target_xy_m": (1e6, 0.0)},  # never reached: the run lasts all its ticks
+    )
+    stamps: list[float] = []
+    launch("bench", graph("bench"), cfg, runner, workdir / f"bench-{runner}.mcap",
+           lambda t, s: stamps.append(time.perf_counter()))
+    return (len(stamps) - 1) / (stamps[-1] - stamps[0])
+
+
+def throughput(size_bytes: int, messages: int) -> dict[str, float]:
+    """Messages/s and MB/s from a publisher process to this process through a loopback router,
+    from the first publish to the last receive (CLOCK_MONOTONIC is shared by all processes)."""
+    from vmnav.shared.zenoh_runner import free_port, open_session, session_config
+
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    session = open_session(session_config("router", [endpoint]))
+    got: queue.SimpleQueue[tuple[int, int]] = queue.SimpleQueue()
+
+    def on_sample(s: Any) -> None:
+        got.put((time.monotonic_ns(), int.from_bytes(s.payload.to_bytes()[:8], "little")))
+
+    sub = session.declare_subscriber("vmnav/bench/throughput", on_sample)
+    pub = subprocess.Popen([sys.executable, "-m", "vmnav.cli.bench", endpoint, str(size_bytes),
+                            str(messages)])
+    try:
+        samples = [got.get(timeout=60) for _ in range(messages)]
+    finally:
+        pub.wait(timeout=60)
+        sub.undeclare()
+        session.close()
+    first_sent = samples[0][1]
+    last_received = samples[-1][0]
+    rate = messages / ((last_received - first_sent) / 1e9)
+    latency_ms = statistics.median((r - s) / 1e6 for r, s in samples)
+    return {"msgs_per_s": rate, "mb_per_s": rate * size_bytes / 1e6, "latency_ms": latency_ms}
+
+
+def _publisher(endpoint: str, size_bytes: int, messages: int) -> None:
+    import zenoh
+
+    from vmnav.shared.zenoh_runner import open_session, session_config
+
+    session = open_session(session_config("peer", ["tcp/127.0.0.1:0"], [endpoint]))
+    pub = session.declare_publisher("vmnav/bench/throughput",
+                                    congestion_control=zenoh.CongestionControl.BLOCK)
+    while not pub.matching_status.matching:
+        time.sleep(0.01)
+    filler = bytes(max(0, size_bytes - 8))
+    for _ in range(messages):
+        pub.put(time.monotonic_ns().to_bytes(8, "little") + filler)
+    time.sleep(0.5)  # let the last samples leave before the session closes
+    session.close()
+
+
+def bench_bus(ticks: int, repeats: int, messages: int, console: Console) -> dict[str, Any]:
+    results: dict[str, Any] = {"repeats": repeats, "ticks": ticks, "services": 6}
+    with tempfile.TemporaryDirectory() as tmp:
+        for runner in ("inproc", "zenoh"):
+            runs = []
+            for i in range(repeats):
+                runs.append(lockstep_ticks_per_s(runner, ticks, Path(tmp)))
+                console.print(f"lockstep {runner} run {i + 1}/{repeats}: {runs[-1]:.0f} ticks/s")
+            results[f"ticks_per_s_{runner}"] = statistics.median(runs)
+            results[f"ticks_per_s_{runner}_runs"] = runs
+    for size in (1_000, 100_000):
+        runs = [throughput(size, messages) for _ in range(repeats)]
+        key = f"{size // 1000}kb"
+        results[f"throughput_{key}_msgs_per_s"] = statistics.median(r["msgs_per_s"] for r in runs)
+        results[f"throughput_{key}_mb_per_s"] = statistics.median(r["mb_per_s"] for r in runs)
+        results[f"latency_{key}_ms"] = statistics.median(r["latency_ms"] for r in runs)
+    table = Table("figure", "median", title=f"vmnav bench bus ({repeats} repeats)")
+    table.add_row("lockstep ticks/s, 6 services, inproc", f"{results['ticks_per_s_inproc']:.0f}")
+    table.add_row("lockstep ticks/s, 6 services, zenoh", f"{results['ticks_per_s_zenoh']:.0f}")
+    for key in ("1kb", "100kb"):
+        table.add_row(f"throughput {key}: msgs/s", f"{results[f'throughput_{key}_msgs_per_s']:.0f}")
+        table.add_row(f"throughput {key}: MB/s", f"{results[f'throughput_{key}_mb_per_s']:.1f}")
+        table.add_row(f"median latency {key}: ms", f"{results[f'latency_{key}_ms']:.2f}")
+    Console().print(table)
+    return results
+
+
+if __name__ == "__main__":  # the publisher process of `throughput`
+    _publisher(sys.argv[1], int(sys.argv[2]), int(sys.argv[3]))

@@ -14,6 +14,7 @@ from typing import Annotated
 import typer
 from rich.console import Console
 from rich.table import Table
+
 from vmnav.shared import __version__
 from vmnav.shared.errors import VmnavError
 
@@ -108,6 +109,7 @@ def demo(
 
 def _run_with_progress(graph_name, services, cfg, runner, record):  # type: ignore[no-untyped-def]
     from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn
+
     from vmnav.shared.runs import launch
 
     total = cfg.run.max_sim_time_s
@@ -212,6 +214,7 @@ def replay(
 ) -> None:
     """Republish a recording on Zenoh in stamp order."""
     from rich.progress import Progress
+
     from vmnav.shared.recording import inspect as inspect_recording
     from vmnav.shared.replay import recorded_namespace
     from vmnav.shared.replay import replay as do_replay

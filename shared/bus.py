@@ -45,17 +45,33 @@ class Envelope:
     def order_key(self) -> tuple[int, str, str, int]:
         return (self.stamp_ns, self.topic, self.publisher, self.seq)
 
-    # Zenoh attachment: stamp (int64), seq (uint32), publisher (utf-8)
-    def attachment(self) -> bytes:
-        return _ATTACH.pack(self.stamp_ns, self.seq) + self.publisher.encode()
 
-    @classmethod
-    def from_wire(cls, topic: str, payload: bytes, attachment: bytes) -> Envelope:
-        stamp_ns, seq = _ATTACH.unpack_from(attachment)
-        return cls(topic, stamp_ns, payload, attachment[_ATTACH.size :].decode(), seq)
+# On the wire (Zenoh), the messages one publisher puts on one topic in one step travel as one
+# sample: the payloads concatenated, and an attachment that says where each begins and what its
+# (stamp, seq) are, after the publisher's name. A replay sends batches of one.
+_HEAD = struct.Struct("<HI")  # publisher name length, message count
+_ITEM = struct.Struct("<qII")  # stamp, seq, payload length
 
 
-_ATTACH = struct.Struct("<qI")
+def encode_batch(envs: Sequence[Envelope]) -> tuple[bytes, bytes]:
+    """(payload, attachment) of one Zenoh sample carrying `envs` (one publisher, one topic)."""
+    publisher = envs[0].publisher.encode()
+    head = [_HEAD.pack(len(publisher), len(envs)), publisher]
+    head += [_ITEM.pack(e.stamp_ns, e.seq, len(e.payload)) for e in envs]
+    return b"".join(e.payload for e in envs), b"".join(head)
+
+
+def decode_batch(topic: str, payload: bytes, attachment: bytes) -> list[Envelope]:
+    name_len, n = _HEAD.unpack_from(attachment)
+    publisher = attachment[_HEAD.size : _HEAD.size + name_len].decode()
+    offset, pos = _HEAD.size + name_len, 0
+    out = []
+    for _ in range(n):
+        stamp_ns, seq, length = _ITEM.unpack_from(attachment, offset)
+        offset += _ITEM.size
+        out.append(Envelope(topic, stamp_ns, payload[pos : pos + length], publisher, seq))
+        pos += length
+    return out
 
 
 @runtime_checkable

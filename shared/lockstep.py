@@ -30,13 +30,14 @@ class RunResult:
 
 
 class Backend(Protocol):
-    def step_phase(self, names: Sequence[str], t_ns: int) -> list[Envelope]:
-        """Step `names` at t; return the watched envelopes they published."""
+    def step_tick(self, phases: Phases, t_ns: int) -> list[Envelope]:
+        """Step every phase of one tick at t, in order; return the watched envelopes published."""
         ...
 
     def close(self) -> None: ...
 
 
+Phases = Sequence[Sequence[str]]
 TickCallback = Callable[[int, MissionStatus | None], None]
 
 
@@ -54,10 +55,9 @@ def drive(
     try:
         while True:
             t = k * tick_ns
-            for phase in schedule.phases:
-                for env in backend.step_phase(phase, t):
-                    if env.topic == topics.STATUS:
-                        status = env.decode()
+            for env in backend.step_tick(schedule.phases, t):
+                if env.topic == topics.STATUS:
+                    status = env.decode()
             k += 1
             if on_tick is not None:
                 on_tick(t, status)
@@ -69,7 +69,7 @@ def drive(
     except KeyboardInterrupt:
         reason = "interrupted"
     if schedule.flush:
-        backend.step_phase(schedule.flush, t)
+        backend.step_tick((schedule.flush,), t)
     return RunResult(t, k, status, reason)
 
 
@@ -97,7 +97,13 @@ class InprocBackend:
         self.sequencers = {s.name: Sequencer(s.name) for s in services}
         self.counts: Counts = {}
 
-    def step_phase(self, names: Sequence[str], t_ns: int) -> list[Envelope]:
+    def step_tick(self, phases: Phases, t_ns: int) -> list[Envelope]:
+        watched = []
+        for names in phases:
+            watched += self._step_phase(names, t_ns)
+        return watched
+
+    def _step_phase(self, names: Sequence[str], t_ns: int) -> list[Envelope]:
         expected = dict(self.counts)  # the barrier: what was sent before this phase
         published: list[Envelope] = []
         for name in names:

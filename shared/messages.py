@@ -29,6 +29,7 @@ from foxglove_schemas_protobuf.PackedElementField_pb2 import PackedElementField
 from foxglove_schemas_protobuf.PointCloud_pb2 import PointCloud
 from mcap_protobuf.schema import build_file_descriptor_set
 from pydantic import BaseModel, BeforeValidator, ConfigDict, PlainSerializer, WithJsonSchema
+
 from vmnav.shared.errors import VmnavError
 
 JSON = "json"

@@ -19,6 +19,7 @@ from mcap.exceptions import McapError
 from mcap.records import Channel, DataEnd, Footer, Message, Metadata, Schema
 from mcap.stream_reader import StreamReader
 from mcap.writer import CompressionType, Writer
+
 from vmnav.shared import __version__, topics
 from vmnav.shared.bus import Envelope
 from vmnav.shared.errors import RecordingError

@@ -15,8 +15,9 @@ from collections.abc import Callable
 from pathlib import Path
 
 import zenoh
+
 from vmnav.shared import topics
-from vmnav.shared.bus import Envelope
+from vmnav.shared.bus import Envelope, decode_batch, encode_batch
 from vmnav.shared.errors import RunError
 from vmnav.shared.recording import RecordingWriter, iter_envelopes, read_metadata
 
@@ -61,7 +62,8 @@ def replay(
             lag = (env.stamp_ns - t0) / 1e9 / speed - (time.monotonic() - wall0)
             if lag > 0:
                 time.sleep(lag)
-        pubs[env.topic].put(env.payload, attachment=env.attachment())
+        payload, attachment = encode_batch([env])
+        pubs[env.topic].put(payload, attachment=attachment)
         if progress is not None and (i % 100 == 0 or i == len(envs) - 1):
             progress(i + 1, len(envs))
     eos.put(json.dumps({"count": len(envs)}).encode())
@@ -113,7 +115,8 @@ def record_namespace(
                 expected = json.loads(s.payload.to_bytes())["count"]
                 continue
             att = s.attachment.to_bytes() if s.attachment is not None else b""
-            writer.write(Envelope.from_wire(str(s.key_expr)[prefix:], s.payload.to_bytes(), att))
+            for env in decode_batch(str(s.key_expr)[prefix:], s.payload.to_bytes(), att):
+                writer.write(env)
             if on_message is not None:
                 on_message(writer.count)
     finally:

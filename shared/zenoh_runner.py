@@ -33,14 +33,35 @@ from pathlib import Path
 from typing import Any
 
 import zenoh
+
 from vmnav.shared import topics
-from vmnav.shared.bus import Counts, Envelope, Inbox, Sequencer, close_service
+from vmnav.shared.bus import (
+    Counts,
+    Envelope,
+    Inbox,
+    Sequencer,
+    close_service,
+    decode_batch,
+    encode_batch,
+)
 from vmnav.shared.errors import RunError, VmnavError
-from vmnav.shared.lockstep import WATCHED, RunResult, TickCallback, check_outputs, drive
+from vmnav.shared.lockstep import (
+    WATCHED,
+    Phases,
+    RunResult,
+    TickCallback,
+    check_outputs,
+    drive,
+)
 from vmnav.shared.wiring import RunContext, Schedule, build
 
 COORDINATOR = "coordinator"
 POLL_S = 0.2
+_BLOCK = zenoh.CongestionControl.BLOCK
+ZENOH_RUNTIME = (
+    "(app: (worker_threads: 1), acc: (worker_threads: 1), net: (worker_threads: 1),"
+    " rx: (max_blocking_threads: 1), tx: (max_blocking_threads: 1))"
+)
 
 
 # ---------------------------------------------------------------------------------------------
@@ -116,10 +137,10 @@ class ZenohBackend:
         ns = ctx.run_id
         self.events: queue.SimpleQueue[tuple[str, Any]] = queue.SimpleQueue()
         self._tick = session.declare_publisher(
-            topics.control_key(ns, "ctl/tick"), congestion_control=zenoh.CongestionControl.BLOCK
+            topics.control_key(ns, "ctl/tick"), congestion_control=_BLOCK, express=True
         )
         self._stop = session.declare_publisher(
-            topics.control_key(ns, "ctl/stop"), congestion_control=zenoh.CongestionControl.BLOCK
+            topics.control_key(ns, "ctl/stop"), congestion_control=_BLOCK, express=True
         )
         self._keep = [
             session.declare_subscriber(
@@ -154,7 +175,8 @@ class ZenohBackend:
         if kind == "data":
             topic, s = item
             att = s.attachment.to_bytes() if s.attachment is not None else b""
-            self.watch.put(Envelope.from_wire(topic, s.payload.to_bytes(), att))
+            for env in decode_batch(topic, s.payload.to_bytes(), att):
+                self.watch.put(env)
             return None
         if kind == "done":
             return _json_payload(item)
@@ -222,11 +244,15 @@ class ZenohBackend:
 
     # -- the barrier
 
-    def step_phase(self, names: Sequence[str], t_ns: int) -> list[Envelope]:
+    def step_tick(self, phases: Phases, t_ns: int) -> list[Envelope]:
+        """One tick: a single broadcast carries the counts so far; each later phase starts when
+        it holds the done messages (and so the counts) of the phases before it, without a round
+        trip through the coordinator."""
         self.t_ns = t_ns
-        tick = {"t_ns": t_ns, "step": list(names), "expect": _encode_counts(self.counts)}
+        tick = {"t_ns": t_ns, "phases": [list(p) for p in phases],
+                "expect": _encode_counts(self.counts)}
         self._tick.put(json.dumps(tick).encode())
-        pending = set(names)
+        pending = {name for names in phases for name in names}
         stall = self.ctx.config.run.stall_timeout_s
         deadline = time.monotonic() + stall
         while pending:
@@ -310,6 +336,9 @@ def _spawn(name: str, ctx: RunContext, endpoint: str, log: Path) -> subprocess.P
         cmd += ["--zenoh-config", str(ctx.config.zenoh.config_file)]
     env = dict(os.environ)
     env.setdefault("OMP_NUM_THREADS", "1")  # deterministic, and faster on 2 cores (k-means, BLAS)
+    # A service's session needs few Zenoh threads; the default pools, one set per process,
+    # cost context switches when six processes share two cores (see `vmnav bench bus`).
+    env.setdefault("ZENOH_RUNTIME", ZENOH_RUNTIME)
     with open(log, "wb") as out:
         # own session: a Ctrl-C at the terminal reaches the launcher, which stops the run in order
         return subprocess.Popen(cmd, stdout=out, stderr=subprocess.STDOUT, env=env,
@@ -387,6 +416,13 @@ def serve(
         session.close()
 
 
+def _earlier_services(ctx: RunContext, name: str) -> list[str]:
+    """Services of the phases before `name`'s: their done messages start `name`'s step."""
+    phases = Schedule.of(ctx.services).phases
+    mine = next((i for i, names in enumerate(phases) if name in names), 0)
+    return [n for names in phases[:mine] for n in names]
+
+
 class _Worker:
     def __init__(self, session: zenoh.Session, ctx: RunContext, service: Any,
                  stop_flag: threading.Event) -> None:
@@ -405,6 +441,9 @@ class _Worker:
                                        lambda s: self.q.put(("tick", s))),
             session.declare_subscriber(topics.control_key(ns, "ctl/stop"),
                                        lambda s: self.q.put(("stop", s))),
+            *[session.declare_subscriber(topics.control_key(ns, f"ctl/done/{name}"),
+                                         lambda s: self.q.put(("done", s)))
+              for name in _earlier_services(ctx, service.name)],
             session.liveliness().declare_subscriber(
                 topics.control_key(ns, "live/*"), lambda s: self.q.put(("live", s)), history=True
             ),
@@ -412,14 +451,15 @@ class _Worker:
         self.prefix_len = len(prefix)
         self.pubs = {
             t: session.declare_publisher(
-                topics.key(ns, t), congestion_control=zenoh.CongestionControl.BLOCK
+                topics.key(ns, t), congestion_control=_BLOCK, express=True
             )
             for t in service.outputs
         }
         self.done_pub = session.declare_publisher(
             topics.control_key(ns, f"ctl/done/{service.name}"),
-            congestion_control=zenoh.CongestionControl.BLOCK,
+            congestion_control=_BLOCK, express=True,
         )
+        self.dones: dict[tuple[str, int], dict[str, Any]] = {}
         self.live: set[str] = set()
         self._tokens = [session.liveliness().declare_token(
             topics.control_key(ns, f"live/{service.name}"))]
@@ -438,9 +478,9 @@ class _Worker:
         if kind == "data":
             topic = str(s.key_expr)[self.prefix_len :]
             att = s.attachment.to_bytes() if s.attachment is not None else b""
-            env = Envelope.from_wire(topic, s.payload.to_bytes(), att)
-            if self.inbox.accepts(env.topic, env.publisher):
-                self.inbox.put(env)
+            for env in decode_batch(topic, s.payload.to_bytes(), att):
+                if self.inbox.accepts(env.topic, env.publisher):
+                    self.inbox.put(env)
         elif kind == "live":
             peer = str(s.key_expr).rsplit("/", 1)[-1]
             if s.kind == zenoh.SampleKind.PUT:
@@ -457,14 +497,26 @@ class _Worker:
             raise _Stop
         elif kind == "tick":
             return _json_payload(s)
+        elif kind == "done":
+            done = _json_payload(s)
+            self.dones[(done["name"], done["t_ns"])] = done
         return None
 
     def loop(self) -> None:
         while True:
             tick = self._handle(*self._get())
-            if tick is None or self.service.name not in tick["step"]:
+            if tick is None:
+                continue
+            t_ns, phases = tick["t_ns"], tick["phases"]
+            mine = [i for i, names in enumerate(phases) if self.service.name in names]
+            if not mine:
                 continue
             expected = _decode_counts(tick["expect"])
+            for earlier in phases[: mine[0]]:  # the phases before ours, this same tick
+                for name in earlier:
+                    while (name, t_ns) not in self.dones:
+                        self._handle(*self._get())
+                    expected.update(_decode_counts(self.dones.pop((name, t_ns))["counts"]))
             while self.inbox.missing(expected):
                 self._handle(*self._get())
             t_ns = tick["t_ns"]
@@ -477,8 +529,12 @@ class _Worker:
                 self.done_pub.put(json.dumps({"name": self.service.name, "t_ns": t_ns,
                                               "error": msg.strip().splitlines()[-1]}).encode())
                 raise
+            by_topic: dict[str, list[Envelope]] = {}
             for env in self.sequencer.stamp(outs):
-                self.pubs[env.topic].put(env.payload, attachment=env.attachment())
+                by_topic.setdefault(env.topic, []).append(env)
+            for topic, envs in by_topic.items():
+                payload, attachment = encode_batch(envs)
+                self.pubs[topic].put(payload, attachment=attachment)
             done = {"name": self.service.name, "t_ns": t_ns,
                     "counts": [[self.service.name, t, n] for t, n in self.sequencer.counts.items()]}
             self.done_pub.put(json.dumps(done).encode())

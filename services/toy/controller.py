@@ -9,6 +9,7 @@ import time
 from collections.abc import Sequence
 
 import numpy as np
+
 from vmnav.shared import topics
 from vmnav.shared.bus import Envelope
 from vmnav.shared.config import ToyConfig

@@ -5,6 +5,7 @@ from __future__ import annotations
 from collections.abc import Sequence
 
 import numpy as np
+
 from vmnav.shared import topics
 from vmnav.shared.bus import Envelope
 from vmnav.shared.messages import Blob

@@ -10,6 +10,7 @@ from __future__ import annotations
 from collections.abc import Sequence
 
 import numpy as np
+
 from vmnav.shared import topics
 from vmnav.shared.bus import NS_PER_S, Envelope
 from vmnav.shared.config import ToyConfig
