@@ -76,6 +76,12 @@ def demo(
     max_sim_time: Annotated[float, typer.Option(min=0.1, help="simulated seconds at most")] = 60.0,
     config: Annotated[Path | None, typer.Option(help="TOML or JSON config file")] = None,
     json_out: Annotated[bool, typer.Option("--json", help="print a JSON summary last")] = False,
+    run_id: Annotated[str | None, typer.Option(help="namespace of the run [default: new]")] = None,
+    zenoh_config: Annotated[Path | None, typer.Option(help="Zenoh JSON5 config: join a "
+                                                      "router instead of hosting one")] = None,
+    spawn: Annotated[bool, typer.Option("--spawn/--attach", help="start the service processes; "
+                                        "--attach: they are "
+                                        "started elsewhere (compose.yaml)")] = True,
 ) -> None:
     """Drive the toy plant to its target with the toy controller, recorded: the foundation's demo
     of the bus, the runners and the recorder (the real mission arrives with the planner)."""
@@ -84,9 +90,13 @@ def demo(
     from vmnav.shared.recording import payload_digest
     from vmnav.shared.wiring import graph
 
-    cfg = load_config(config, run={"seed": seed, "max_sim_time_s": max_sim_time})
+    cfg = load_config(config, run={"seed": seed, "max_sim_time_s": max_sim_time},
+                      zenoh={"config_file": zenoh_config} if zenoh_config else {})
     record = record or Path("recordings") / f"demo-{seed}.mcap"
-    result = _run_with_progress("toy", graph("toy"), cfg, runner, record)
+    result = _run_with_progress("toy", graph("toy"), cfg, runner, record, run_id, spawn)
+    if not spawn:
+        console.print(f"run {run_id or 'toy'} finished; the recorder wrote {record}")
+        return
     info = inspect_recording(record)
     status = result.status
     summary = {
@@ -107,7 +117,8 @@ def demo(
         print(json.dumps(summary))
 
 
-def _run_with_progress(graph_name, services, cfg, runner, record):  # type: ignore[no-untyped-def]
+def _run_with_progress(graph_name, services, cfg, runner, record,  # type: ignore[no-untyped-def]
+                       run_id=None, spawn=True):
     from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn
 
     from vmnav.shared.runs import launch
@@ -125,7 +136,7 @@ def _run_with_progress(graph_name, services, cfg, runner, record):  # type: igno
                         f"{status.distance_to_goal_m:.1f} m to go") if status else ""
                 bar.update(task, completed=min(t_ns / 1e9, total), status=text)
 
-        return launch(graph_name, services, cfg, runner, record, on_tick)
+        return launch(graph_name, services, cfg, runner, record, on_tick, run_id, spawn)
 
 
 @app.command(rich_help_panel="Run")

@@ -68,7 +68,7 @@ def drive(
                 break
     except KeyboardInterrupt:
         reason = "interrupted"
-    if schedule.flush:
+    if schedule.flush and reason != "interrupted":  # an interrupted tick may still be running
         backend.step_tick((schedule.flush,), t)
     return RunResult(t, k, status, reason)
 

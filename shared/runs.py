@@ -76,6 +76,7 @@ def launch(
     recording: Path | None,
     on_tick: TickCallback | None = None,
     run_id: str | None = None,
+    spawn: bool = True,
 ) -> RunResult:
     """Run `services` under `runner` ("zenoh" or "inproc"), recording to `recording`."""
     if runner not in RUNNERS:
@@ -87,7 +88,7 @@ def launch(
         return run_inproc(ctx, on_tick)
     from vmnav.shared.zenoh_runner import run_zenoh
 
-    return run_zenoh(ctx, on_tick)
+    return run_zenoh(ctx, on_tick, spawn=spawn)
 
 
 def dumps_result(result: RunResult) -> str:

@@ -1,0 +1,40 @@
+"""Shared helpers: run the real `vmnav` command, and short toy runs through the Python API."""
+
+from __future__ import annotations
+
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+from vmnav.shared.config import VmnavConfig, load_config
+from vmnav.shared.lockstep import RunResult
+from vmnav.shared.runs import launch
+from vmnav.shared.wiring import graph
+
+VMNAV = [sys.executable, "-m", "vmnav.cli"]
+
+
+def run_cli(*args: str, timeout: float = 120, check: bool = False) -> subprocess.CompletedProcess:
+    env = dict(os.environ, COLUMNS="200")
+    proc = subprocess.run([*VMNAV, *args], capture_output=True, text=True, timeout=timeout,
+                          env=env)
+    if check and proc.returncode != 0:
+        raise AssertionError(f"vmnav {' '.join(args)} failed:\n{proc.stdout}\n{proc.stderr}")
+    return proc
+
+
+def toy_config(seed: int = 0, sim_s: float = 8.0, **toy: object) -> VmnavConfig:
+    return load_config(run={"seed": seed, "max_sim_time_s": sim_s}, toy=toy)
+
+
+def toy_run(runner: str, path: Path, cfg: VmnavConfig | None = None,
+            graph_name: str = "toy", on_tick=None) -> RunResult:
+    return launch(graph_name, graph(graph_name), cfg or toy_config(), runner, path, on_tick)
+
+
+@pytest.fixture
+def cli():
+    return run_cli

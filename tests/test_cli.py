@@ -1,0 +1,162 @@
+"""The command line as a user meets it: clear one-line errors, no tracebacks, useful output."""
+
+from __future__ import annotations
+
+import json
+import shutil
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+from vmnav.shared import __version__
+from vmnav.shared.recording import payload_digest
+from vmnav.shared.zenoh_runner import free_port
+
+from .conftest import VMNAV, run_cli, toy_config, toy_run
+
+REPO = Path(__file__).resolve().parents[1]
+
+
+def _one_line_error(proc: subprocess.CompletedProcess, *needles: str) -> None:
+    assert proc.returncode != 0
+    assert "Traceback" not in proc.stderr
+    lines = [ln for ln in proc.stderr.splitlines() if ln.strip()]
+    assert len(lines) == 1, proc.stderr
+    for needle in needles:
+        assert needle in lines[0]
+
+
+def test_version():
+    proc = run_cli("--version", check=True)
+    assert proc.stdout.strip() == f"vmnav {__version__}"
+
+
+def test_inspect_a_missing_file(tmp_path):
+    _one_line_error(run_cli("inspect", str(tmp_path / "nope.mcap")), "no such file")
+
+
+def test_inspect_a_file_that_is_not_mcap(tmp_path):
+    bad = tmp_path / "notes.mcap"
+    bad.write_text("hello")
+    _one_line_error(run_cli("inspect", str(bad)), "not an MCAP file")
+
+
+def test_inspect_a_truncated_file(tmp_path):
+    good = tmp_path / "good.mcap"
+    toy_run("inproc", good, toy_config(sim_s=3.0))
+    cut = tmp_path / "cut.mcap"
+    cut.write_bytes(good.read_bytes()[: good.stat().st_size // 2])
+    _one_line_error(run_cli("inspect", str(cut)), "truncated")
+    _one_line_error(run_cli("replay", str(cut)), "truncated")
+    part = run_cli("inspect", str(cut), "--allow-truncated", "--json", check=True)
+    assert json.loads(part.stdout)["truncated"] is True
+
+
+def test_inspect_json_reports_topics_counts_rates_and_metadata(tmp_path):
+    path = tmp_path / "run.mcap"
+    toy_run("inproc", path, toy_config(sim_s=3.0))
+    info = json.loads(run_cli("inspect", str(path), "--json", check=True).stdout)
+    truth = next(c for c in info["channels"] if c["topic"] == "sim/truth")
+    assert truth["count"] == 151 and truth["rate_hz"] == pytest.approx(50.0)
+    assert truth["schema"] == "vmnav.Truth" and truth["schema_encoding"] == "jsonschema"
+    assert info["duration_s"] == pytest.approx(3.0)
+    assert info["metadata"]["vmnav.run"]["seed"] == "0"
+    table = run_cli("inspect", str(path), check=True).stdout
+    assert "sim/truth" in table and "vmnav.versions" in table
+
+
+def test_digest_command_matches_the_library(tmp_path):
+    path = tmp_path / "run.mcap"
+    toy_run("inproc", path, toy_config(sim_s=2.0))
+    assert run_cli("digest", str(path), check=True).stdout.strip() == payload_digest(path)
+
+
+def test_unknown_service_is_a_clear_error():
+    _one_line_error(run_cli("service", "sonar-magic"), "unknown service", "recorder")
+
+
+def test_bad_runner_is_a_usage_error():
+    proc = run_cli("demo", "--runner", "ros")
+    assert proc.returncode == 2 and "Traceback" not in proc.stderr
+    assert "zenoh" in proc.stderr
+
+
+def test_bad_config_file_is_a_clear_error(tmp_path):
+    cfg = tmp_path / "bad.toml"
+    cfg.write_text("[run]\ntick_hz = -3\n")
+    _one_line_error(run_cli("demo", "--runner", "inproc", "--config", str(cfg)), "run.tick_hz")
+
+
+def test_a_service_with_no_run_to_join_says_so():
+    proc = run_cli("service", "toy-plant", "--namespace", "nobody-home", "--connect",
+                   f"tcp/127.0.0.1:{free_port()}", "--manifest-timeout", "2")
+    _one_line_error(proc, "no run 'nobody-home'")
+
+
+def test_demo_json_summary_is_the_last_line(tmp_path):
+    proc = run_cli("demo", "--runner", "inproc", "--max-sim-time", "5", "--record",
+                   str(tmp_path / "d.mcap"), "--json", check=True)
+    summary = json.loads(proc.stdout.strip().splitlines()[-1])
+    assert summary["runner"] == "inproc" and summary["messages"] > 0
+    assert summary["digest"] == payload_digest(tmp_path / "d.mcap")
+
+
+def test_services_started_elsewhere_join_an_attached_launcher(tmp_path):
+    """The compose.yaml topology without Docker: the launcher hosts a router from a Zenoh config
+    file and starts nothing; three `vmnav service` processes join it."""
+    port = free_port()
+    router = tmp_path / "router.json5"
+    router.write_text(f'{{ mode: "router", listen: {{ endpoints: ["tcp/127.0.0.1:{port}"] }},'
+                      ' scouting: { multicast: { enabled: false } } }')
+    record = tmp_path / "attached.mcap"
+    services = [
+        subprocess.Popen([*VMNAV, "service", name, "--namespace", "attached", "--connect",
+                          f"tcp/127.0.0.1:{port}"], stdout=subprocess.PIPE,
+                         stderr=subprocess.PIPE, text=True)
+        for name in ("toy-plant", "toy-controller", "recorder")
+    ]
+    try:
+        proc = run_cli("demo", "--attach", "--run-id", "attached", "--zenoh-config", str(router),
+                       "--max-sim-time", "5", "--record", str(record))
+        assert proc.returncode == 0, proc.stderr
+        for svc in services:
+            svc.wait(timeout=60)
+            assert svc.returncode == 0, svc.stderr.read()
+    finally:
+        for svc in services:
+            svc.kill()
+    alone = tmp_path / "alone.mcap"
+    toy_run("inproc", alone, toy_config(sim_s=5.0))
+    assert payload_digest(record) == payload_digest(alone)
+
+
+def test_compose_file_is_valid():
+    binary = shutil.which("docker-compose") or str(Path(sys.executable).parent / "docker-compose")
+    proc = subprocess.run([binary, "-f", str(REPO / "compose.yaml"), "config", "--services"],
+                          capture_output=True, text=True, timeout=60)
+    assert proc.returncode == 0, proc.stderr
+    assert set(proc.stdout.split()) == {"zenoh", "launcher", "toy-plant", "toy-controller",
+                                        "recorder"}
+
+
+def test_ctrl_c_on_the_launcher_stops_the_run_and_finishes_the_recording(tmp_path):
+    import signal
+    import time
+
+    cfg = tmp_path / "far.toml"
+    cfg.write_text("[toy]\ntarget_xy_m = [100000.0, 0.0]\n")
+    record = tmp_path / "interrupted.mcap"
+    proc = subprocess.Popen([*VMNAV, "demo", "--max-sim-time", "100000", "--config", str(cfg),
+                             "--record", str(record)], stdout=subprocess.PIPE,
+                            stderr=subprocess.PIPE, text=True)
+    deadline = time.monotonic() + 60
+    while (not record.exists() or record.stat().st_size < 20_000) and time.monotonic() < deadline:
+        time.sleep(0.2)
+    proc.send_signal(signal.SIGINT)
+    _, err = proc.communicate(timeout=60)
+    assert proc.returncode == 0, err
+    assert "Traceback" not in err
+    info = json.loads(run_cli("inspect", str(record), "--json", check=True).stdout)
+    assert not info["truncated"] and info["messages"] > 100

@@ -1,0 +1,114 @@
+"""Every topic's message round-trips, and its schema describes what it encodes."""
+
+from __future__ import annotations
+
+import json
+
+import jsonschema
+import numpy as np
+import pytest
+
+from vmnav.shared import messages as m
+from vmnav.shared import topics
+
+
+def sample_messages() -> dict[str, object]:
+    """One realistic message for every topic of DESIGN.md's table."""
+    cov = (0.1, 0.0, 0.0, 0.0, 0.1, 0.0, 0.0, 0.0, 0.01)
+    grid = np.arange(12, dtype=np.float32).reshape(3, 4)
+    path = ((0.0, 0.0), (5.0, 1.0), (9.5, 2.0))
+    return {
+        topics.CLOCK: m.Clock(t_ns=100_000_000),
+        topics.SIM_TRUTH: m.Truth(x_m=1.0, y_m=-2.0, yaw_rad=0.3, u_mps=1.2, v_mps=0.1,
+                                  r_radps=0.01),
+        topics.DVL: m.DvlSample(u_mps=1.21, v_mps=0.09),
+        topics.IMU: m.ImuSample(yaw_rad=0.31, yaw_rate_radps=0.0),
+        topics.SONAR: m.SonarImage(range_min_m=0.5, range_max_m=30.0, n_bins=3, n_beams=2,
+                                   bearings_rad=(-1.1, 1.1), image=bytes(range(6))),
+        topics.THRUST: m.Thrust(surge_n=100.0, sway_n=0.0, yaw_nm=-5.0),
+        topics.SETPOINT: m.Setpoint(surge_mps=1.0, sway_mps=0.0, yaw_rate_radps=0.05),
+        topics.SLAM_POSE: m.PoseEstimate(x_m=1.0, y_m=2.0, yaw_rad=0.1, covariance=cov),
+        topics.SLAM_GRAPH: m.PoseGraph(
+            keys=(0, 1), stamps_ns=(0, 5_000_000_000), poses=((0, 0, 0), (3, 0, 0.1)),
+            covariances=(cov, cov),
+            factors=(m.Factor(kind="prior", keys=(0,), measurement=(0, 0, 0), covariance=cov),
+                     m.Factor(kind="odometry", keys=(0, 1), measurement=(3, 0, 0.1),
+                              covariance=cov)),
+        ),
+        topics.SLAM_SCAN: m.KeyframeScan(5, 7, (3.0, 1.0, 0.5),
+                                         np.array([[1, 2], [3, 4.5]], np.float32),
+                                         np.array([200, 180], np.float32)),
+        topics.SLAM_OCCUPANCY: m.OccupancyGrid(5, (-10.0, -20.0), 0.2, grid),
+        topics.VIRTUAL_MAP: m.VirtualMap(5, (-10.0, -20.0), 2.0, np.full((2, 3), 9.0),
+                                         np.full((2, 3), 0.5), np.full((2, 3), 4.0)),
+        topics.GOAL: m.Goal(x_m=100.0, y_m=50.0, tolerance_m=3.0),
+        topics.CANDIDATES: m.Candidates(replan=1, strategy="vm", candidates=(
+            m.Candidate(kind="sd", waypoint=(9.5, 2.0), heading_rad=0.2, path=path,
+                        uncertainty=-12.0, length_m=10.0, utility=-18.0),)),
+        topics.PATH: m.PlannedPath(replan=1, kind="sd", waypoint=(9.5, 2.0), path=path),
+        topics.STATUS: m.MissionStatus(state="running", distance_m=12.0, distance_to_goal_m=80.0),
+        topics.timing("planner"): m.Timing(name="utility", wall_s=0.0012),
+        topics.BENCH_BLOB: m.Blob(index=3, data=b"\x00\xff" * 8),
+    }
+
+
+def test_every_topic_of_the_design_has_a_sample():
+    assert set(topics.all_topics()) <= set(sample_messages())
+
+
+@pytest.mark.parametrize("topic", list(sample_messages()))
+def test_message_round_trips_byte_for_byte(topic):
+    msg = sample_messages()[topic]
+    data = msg.encode()
+    back = topics.message_type(topic).decode(data)
+    assert back.encode() == data
+
+
+@pytest.mark.parametrize("topic", [t for t, msg in sample_messages().items()
+                                   if isinstance(msg, m.JsonMessage)])
+def test_json_payload_validates_against_its_schema(topic):
+    msg = sample_messages()[topic]
+    schema = msg.schema()
+    assert (schema.encoding, schema.message_encoding) == ("jsonschema", "json")
+    jsonschema.validate(json.loads(msg.encode()), json.loads(schema.data))
+
+
+def test_json_schema_rejects_a_wrong_payload():
+    schema = json.loads(m.Truth.schema().data)
+    with pytest.raises(jsonschema.ValidationError):
+        jsonschema.validate({"x_m": "north"}, schema)
+
+
+def test_decode_of_garbage_is_a_message_error():
+    with pytest.raises(m.MessageError):
+        m.Truth.decode(b"{not json")
+    with pytest.raises(m.MessageError):
+        m.VirtualMap.decode(b"\xff\xff\xff")
+
+
+def test_virtual_map_keeps_covariances_and_log_det():
+    vm = sample_messages()[topics.VIRTUAL_MAP]
+    back = m.VirtualMap.decode(vm.encode())
+    np.testing.assert_array_equal(back.cov_xy, vm.cov_xy)
+    np.testing.assert_allclose(back.logdet, np.log(9.0 * 4.0 - 0.25))
+
+
+def test_keyframe_scan_names_its_keyframe_and_pose():
+    scan = m.KeyframeScan.decode(sample_messages()[topics.SLAM_SCAN].encode())
+    assert scan.key == 7
+    np.testing.assert_allclose(scan.pose, (3.0, 1.0, 0.5), atol=1e-12)
+    np.testing.assert_array_equal(scan.points_xy, [[1, 2], [3, 4.5]])
+
+
+def test_unknown_topic_names_the_known_ones():
+    with pytest.raises(topics.UnknownTopicError, match="sensors/dvl"):
+        topics.message_type("sensors/gps")
+
+
+@pytest.mark.parametrize(("pattern", "topic", "expected"), [
+    ("**", "sensors/dvl", True), ("sensors/*", "sensors/dvl", True),
+    ("sensors/*", "sim/truth", False), ("*/timing", "planner/timing", True),
+    ("sim/truth", "sim/truth/x", False), ("**/timing", "a/b/timing", True),
+])
+def test_topic_patterns_follow_zenoh_rules(pattern, topic, expected):
+    assert topics.matches(pattern, topic) is expected
