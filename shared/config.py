@@ -72,6 +72,115 @@ class ToyConfig(_Section):
     load_bytes: int = Field(1024, ge=0, description="payload size of each toy load service")
 
 
+class VehicleConfig(_Section):
+    """3-DOF (surge, sway, yaw) Fossen model of a RexROV2-class vehicle.
+
+    Rigid-body mass and yaw inertia, linear surge/sway damping: the RexROV2 description of
+    UUV Simulator (m = 1862.87 kg, Izz = 691.23 kg m^2, Xu = 74.82 N s/m, Yv = 69.48 N s/m).
+    Added mass, yaw and quadratic damping: the RexROV hydrodynamic model of UUV Simulator, on
+    which RexROV2's is based. Saturation: what RexROV2's six horizontal-plane thrusters give,
+    rounded down (documented estimate, not a datasheet figure).
+    """
+
+    mass_kg: float = Field(1862.87, gt=0)
+    inertia_z_kgm2: float = Field(691.23, gt=0)
+    added_mass_surge_kg: float = Field(779.79, ge=0)
+    added_mass_sway_kg: float = Field(1222.0, ge=0)
+    added_inertia_yaw_kgm2: float = Field(224.32, ge=0)
+    damping_surge_ns_per_m: float = Field(74.82, ge=0)
+    damping_sway_ns_per_m: float = Field(69.48, ge=0)
+    damping_yaw_nms_per_rad: float = Field(105.0, ge=0)
+    quad_damping_surge_ns2_per_m2: float = Field(748.22, ge=0)
+    quad_damping_sway_ns2_per_m2: float = Field(992.53, ge=0)
+    quad_damping_yaw_nms2_per_rad2: float = Field(523.27, ge=0)
+    max_surge_n: float = Field(1500.0, gt=0, description="surge force saturation")
+    max_sway_n: float = Field(1000.0, gt=0, description="sway force saturation")
+    max_yaw_nm: float = Field(800.0, gt=0, description="yaw moment saturation")
+    radius_m: float = Field(1.3, gt=0, description="collision radius (half of RexROV2's 2.6 m)")
+
+
+class SonarConfig(_Section):
+    """Forward-looking imaging sonar (paper Sec. V-A: 30 m, -65..+65 deg, 5 Hz, sigma_r 0.2 m,
+    sigma_theta 0.02 rad; beams and bins are those of an Oculus-class multibeam, downsampled)."""
+
+    rate_hz: float = Field(5.0, gt=0)
+    range_max_m: float = Field(30.0, gt=0)
+    range_min_m: float = Field(0.5, ge=0)
+    aperture_min_deg: float = -65.0
+    aperture_max_deg: float = 65.0
+    n_beams: int = Field(128, ge=2)
+    n_bins: int = Field(150, ge=2)
+    sigma_range_m: float = Field(0.2, ge=0)
+    sigma_bearing_rad: float = Field(0.02, ge=0)
+    rays_per_beam: int = Field(3, ge=1, description="sub-rays across each beam's width")
+    spread_beams: float = Field(1.0, ge=0, description="beam spreading, Gaussian sigma in beams")
+    spread_bins: float = Field(1.0, ge=0, description="pulse spreading, Gaussian sigma in bins")
+    return_gain: float = Field(220.0, gt=0, description="intensity of a normal-incidence return")
+    attenuation_per_m: float = Field(0.01, ge=0, description="two-way loss, fraction per metre")
+    speckle: bool = Field(True, description="multiply returns by unit-mean exponential speckle")
+    noise_level: float = Field(6.0, ge=0, description="mean background (Rayleigh) intensity")
+    clutter_per_image: float = Field(3.0, ge=0, description="mean clutter blobs per image")
+    clutter_level: float = Field(90.0, ge=0, description="peak clutter intensity")
+
+
+class DvlConfig(_Section):
+    """DVL (paper: 50 Hz, sigma 0.1 m/s). On top of the paper's white noise, a scale factor error
+    and a bias, each a first-order Gauss-Markov process: real DVLs are specified to a few tenths
+    of a percent plus a few mm/s, and it is these slow errors, not white noise, that make dead
+    reckoning drift by metres per 100 m."""
+
+    rate_hz: float = Field(50.0, gt=0)
+    sigma_mps: float = Field(0.1, ge=0)
+    scale_sigma: float = Field(0.01, ge=0, description="scale-factor error, stationary sigma")
+    scale_tau_s: float = Field(600.0, gt=0)
+    bias_sigma_mps: float = Field(0.01, ge=0)
+    bias_tau_s: float = Field(300.0, gt=0)
+
+
+class ImuConfig(_Section):
+    """IMU / AHRS heading (paper: 7 Hz, sigma 0.015 rad), with a slowly wandering heading bias
+    (1.5 deg stationary sigma, 15 min correlation: a magnetically aided AHRS near steel
+    structures) that bends a dead-reckoned track by a few metres per 100 m."""
+
+    rate_hz: float = Field(7.0, gt=0)
+    sigma_yaw_rad: float = Field(0.015, ge=0)
+    sigma_yaw_rate_radps: float = Field(0.002, ge=0)
+    heading_bias_sigma_rad: float = Field(0.026, ge=0)
+    heading_bias_tau_s: float = Field(900.0, gt=0)
+
+
+class SimConfig(_Section):
+    step_hz: float = Field(50.0, gt=0, description="fixed integration step of the vehicle model")
+    truth_hz: float = Field(50.0, gt=0, description="rate of sim/truth")
+    vehicle: VehicleConfig = VehicleConfig()
+    sonar: SonarConfig = SonarConfig()
+    dvl: DvlConfig = DvlConfig()
+    imu: ImuConfig = ImuConfig()
+
+
+class ControlConfig(_Section):
+    """Pure-pursuit guidance and velocity PIDs."""
+
+    pose_source: str = Field("slam/pose", pattern="^(slam/pose|sim/truth)$",
+                             description="where guidance reads the vehicle pose")
+    cruise_speed_mps: float = Field(1.0, gt=0)
+    lookahead_m: float = Field(6.0, gt=0)
+    max_yaw_rate_radps: float = Field(0.25, gt=0)
+    slow_down_m: float = Field(6.0, ge=0, description="speed ramps down over the path's last m")
+    surge_kp: float = Field(1200.0, ge=0, description="N per m/s")
+    surge_ki: float = Field(150.0, ge=0, description="N per m")
+    sway_kp: float = Field(1500.0, ge=0, description="N per m/s")
+    sway_ki: float = Field(150.0, ge=0)
+    yaw_kp: float = Field(3000.0, ge=0, description="N m per rad/s")
+    yaw_ki: float = Field(300.0, ge=0)
+    integral_limit: float = Field(2.0, gt=0, description="anti-windup bound on each integral")
+
+
+class MissionConfig(_Section):
+    world: str = Field("marina", description="built-in world name or a world .toml file")
+    route: str = Field("explore", description="'explore' or 'goal1' / 'goal2' / 'goal3'")
+
+
 class VmnavConfig(BaseSettings):
     """The resolved configuration of one run."""
 
@@ -83,16 +192,24 @@ class VmnavConfig(BaseSettings):
     zenoh: ZenohConfig = ZenohConfig()
     recorder: RecorderConfig = RecorderConfig()
     toy: ToyConfig = ToyConfig()
+    sim: SimConfig = SimConfig()
+    control: ControlConfig = ControlConfig()
+    mission: MissionConfig = MissionConfig()
 
     def with_overrides(self, **sections: dict[str, Any]) -> VmnavConfig:
         """A copy with some fields of some sections replaced, validated."""
-        data = self.model_dump()
-        for section, values in sections.items():
-            data[section] = {**data[section], **values}
-        return _validate(data)
+        return _validate(_merge(self.model_dump(), sections))
 
     def to_json(self) -> str:
         return self.model_dump_json()
+
+
+def _merge(base: dict[str, Any], over: dict[str, Any]) -> dict[str, Any]:
+    """`over` on top of `base`, nested dicts merged key by key."""
+    out = dict(base)
+    for k, v in over.items():
+        out[k] = _merge(out[k], v) if isinstance(v, dict) and isinstance(out.get(k), dict) else v
+    return out
 
 
 def _validate(data: dict[str, Any]) -> VmnavConfig:

@@ -152,6 +152,7 @@ class Truth(JsonMessage):
     u_mps: float  # surge
     v_mps: float  # sway
     r_radps: float  # yaw rate
+    collided: bool = False  # the vehicle has hit a structure (it then stays where it hit)
 
 
 class DvlSample(JsonMessage):

@@ -37,12 +37,16 @@ SERVICES: dict[str, ServiceSpec] = {
         ServiceSpec("toy-load-2", "vmnav.services.toy.load:make"),
         ServiceSpec("toy-load-3", "vmnav.services.toy.load:make"),
         ServiceSpec("recorder", "vmnav.services.recorder.service:make", flush=True),
+        ServiceSpec("sim", "vmnav.services.sim.service:make", CLOCK_MASTER_PHASE),
+        ServiceSpec("control", "vmnav.services.control.service:make"),
     )
 }
 
 GRAPHS: dict[str, tuple[str, ...]] = {
     # the foundation's demo: a toy plant driven to a target by a toy controller, recorded
     "toy": ("toy-plant", "toy-controller", "recorder"),
+    # the AUV driven along a route on a chosen pose source (`vmnav drive`)
+    "drive": ("sim", "control", "recorder"),
     # six services for `vmnav bench bus`
     "bench": ("toy-plant", "toy-controller", "toy-load-1", "toy-load-2", "toy-load-3", "recorder"),
 }

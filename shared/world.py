@@ -1,0 +1,203 @@
+"""Environments: the structures of a world, its start, its numbered goals and its exploration route.
+
+A world is a TOML file (the built-in ones are in `shared/worlds/`; a user's is any path):
+
+    name = "marina"
+    bounds_m = [0, 0, 300, 200]          # x_min, y_min, x_max, y_max in `map` (ENU, metres)
+    start = { x_m = 95, y_m = 70, yaw_deg = 0 }
+    goals = [[280, 180], [250, 100], [200, 190]]   # goal 1, 2, 3
+    goal_tolerance_m = 3.0
+    explore = [[95, 70], [120, 55], ...]           # the teleoperated exploration route
+
+    [[structures]]                       # a solid polygon (seawall, pier, hull, island)
+    name = "seawall"
+    kind = "polygon"
+    points = [[0, 0], [5, 0], [5, 200], [0, 200]]
+
+    [[structures]]                       # a vertical cylinder (fish pen, buoy, mooring)
+    kind = "circle"
+    center = [125, 75]
+    radius_m = 12.5
+
+    [[structures]]                       # a straight row of piles
+    kind = "piles"
+    start = [100, 72]
+    end = [250, 72]
+    spacing_m = 8.0
+    radius_m = 0.6
+
+A file that does not parse, or whose values are wrong, gets a `WorldError` that names the file,
+the line and the field.
+"""
+
+from __future__ import annotations
+
+import math
+import re
+import tomllib
+from functools import cache
+from pathlib import Path
+from typing import Annotated, Any, Literal
+
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
+
+from vmnav.shared.errors import VmnavError
+
+WORLDS_DIR = Path(__file__).with_name("worlds")
+
+XY = tuple[float, float]
+
+
+class WorldError(VmnavError):
+    """A world file is missing or malformed."""
+
+
+class _Model(BaseModel):
+    model_config = ConfigDict(extra="forbid", frozen=True)
+
+
+class Pose2(_Model):
+    x_m: float
+    y_m: float
+    yaw_deg: float = 0.0
+
+    @property
+    def yaw_rad(self) -> float:
+        return math.radians(self.yaw_deg)
+
+
+class Polygon(_Model):
+    kind: Literal["polygon"]
+    name: str = ""
+    points: tuple[XY, ...] = Field(min_length=3)
+
+
+class Circle(_Model):
+    kind: Literal["circle"]
+    name: str = ""
+    center: XY
+    radius_m: float = Field(gt=0)
+
+
+class Piles(_Model):
+    kind: Literal["piles"]
+    name: str = ""
+    start: XY
+    end: XY
+    spacing_m: float = Field(gt=0)
+    radius_m: float = Field(gt=0)
+
+    def centers(self) -> list[XY]:
+        length = math.dist(self.start, self.end)
+        n = int(length // self.spacing_m) + 1
+        return [
+            (self.start[0] + (self.end[0] - self.start[0]) * i * self.spacing_m / max(length, 1e-9),
+             self.start[1] + (self.end[1] - self.start[1]) * i * self.spacing_m / max(length, 1e-9))
+            for i in range(n)
+        ]
+
+
+Structure = Annotated[Polygon | Circle | Piles, Field(discriminator="kind")]
+
+
+class World(_Model):
+    name: str
+    description: str = ""
+    bounds_m: tuple[float, float, float, float]
+    start: Pose2
+    goals: tuple[XY, XY, XY]
+    goal_tolerance_m: float = Field(3.0, gt=0)
+    explore: tuple[XY, ...] = Field(min_length=2)
+    structures: tuple[Structure, ...] = Field(min_length=1)
+
+    @model_validator(mode="after")
+    def _inside_bounds(self) -> World:
+        x0, y0, x1, y1 = self.bounds_m
+        if not (x1 > x0 and y1 > y0):
+            raise ValueError("bounds_m must be [x_min, y_min, x_max, y_max] with max > min")
+        named = [("start", (self.start.x_m, self.start.y_m))]
+        named += [(f"goals[{i}]", g) for i, g in enumerate(self.goals)]
+        named += [(f"explore[{i}]", p) for i, p in enumerate(self.explore)]
+        for what, (x, y) in named:
+            if not (x0 <= x <= x1 and y0 <= y <= y1):
+                raise ValueError(f"{what} ({x}, {y}) lies outside bounds_m {list(self.bounds_m)}")
+        return self
+
+    @property
+    def size_m(self) -> tuple[float, float]:
+        return (self.bounds_m[2] - self.bounds_m[0], self.bounds_m[3] - self.bounds_m[1])
+
+    def shapes(self) -> list[Any]:
+        """Every structure as a shapely polygon (circles and piles as 64-gons)."""
+        from shapely.geometry import Point
+        from shapely.geometry import Polygon as ShapelyPolygon
+
+        out: list[Any] = []
+        for s in self.structures:
+            if isinstance(s, Polygon):
+                out.append(ShapelyPolygon(s.points))
+            elif isinstance(s, Circle):
+                out.append(Point(s.center).buffer(s.radius_m, 16))
+            else:
+                out += [Point(c).buffer(s.radius_m, 16) for c in s.centers()]
+        return out
+
+    def goal(self, number: int) -> XY:
+        """Goal 1, 2 or 3."""
+        if number not in (1, 2, 3):
+            raise WorldError(f"world {self.name} has goals 1, 2 and 3, not {number}")
+        return self.goals[number - 1]
+
+
+def builtin_worlds() -> list[str]:
+    return sorted(p.stem for p in WORLDS_DIR.glob("*.toml"))
+
+
+@cache
+def load_world(name_or_path: str) -> World:
+    """A built-in world by name (`marina`), or a world file by path."""
+    path = Path(name_or_path)
+    if path.suffix != ".toml":
+        path = WORLDS_DIR / f"{name_or_path}.toml"
+        if not path.is_file():
+            raise WorldError(f"unknown world {name_or_path!r}; built-in worlds: "
+                             f"{', '.join(builtin_worlds())} (or give a .toml file)")
+    if not path.is_file():
+        raise WorldError(f"world file {path} does not exist")
+    text = path.read_text()
+    try:
+        data = tomllib.loads(text)
+    except tomllib.TOMLDecodeError as exc:
+        raise WorldError(f"{path}: not valid TOML: {exc}") from None
+    try:
+        return World.model_validate(data)
+    except ValidationError as exc:
+        err = exc.errors()[0]
+        loc = [p for p in err["loc"] if p not in ("polygon", "circle", "piles")]
+        field = ".".join(str(p) if isinstance(p, str) else f"[{p}]" for p in loc)
+        field = field.replace(".[", "[")
+        line = _line_of(text, loc)
+        where = f"{path} line {line}" if line else str(path)
+        msg = err["msg"].removeprefix("Value error, ")
+        raise WorldError(f"{where}: {field or 'file'}: {msg}") from None
+
+
+def _line_of(text: str, loc: list[object]) -> int | None:
+    """The line a validation error points at: the k-th `[[structures]]` header for
+    structures[k], else the line that sets the top-level key."""
+    lines = text.splitlines()
+    if len(loc) >= 2 and loc[0] == "structures" and isinstance(loc[1], int):
+        headers = [i for i, ln in enumerate(lines) if ln.strip() == "[[structures]]"]
+        if loc[1] < len(headers):
+            start = headers[loc[1]]
+            end = headers[loc[1] + 1] if loc[1] + 1 < len(headers) else len(lines)
+            if len(loc) >= 3:
+                for i in range(start, end):
+                    if re.match(rf"\s*{re.escape(str(loc[2]))}\s*=", lines[i]):
+                        return i + 1
+            return start + 1
+    if loc:
+        for i, ln in enumerate(lines):
+            if re.match(rf"\s*{re.escape(str(loc[0]))}\s*=", ln):
+                return i + 1
+    return None
