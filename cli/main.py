@@ -139,6 +139,134 @@ def _run_with_progress(graph_name, services, cfg, runner, record,  # type: ignor
         return launch(graph_name, services, cfg, runner, record, on_tick, run_id, spawn)
 
 
+def _check_world(value: str) -> str:
+    from vmnav.shared.world import load_world
+
+    try:
+        load_world(value)
+    except VmnavError as exc:
+        raise typer.BadParameter(str(exc)) from None
+    return value
+
+
+@app.command(rich_help_panel="Worlds")
+def worlds(
+    json_out: Annotated[bool, typer.Option("--json", help="print JSON")] = False,
+) -> None:
+    """The built-in environments: size, start and goals."""
+    from vmnav.shared.world import builtin_worlds, load_world
+
+    rows = []
+    for name in builtin_worlds():
+        w = load_world(name)
+        rows.append({"name": name, "size_m": list(w.size_m),
+                     "start": [w.start.x_m, w.start.y_m, w.start.yaw_deg],
+                     "goals": [list(g) for g in w.goals], "structures": len(w.structures),
+                     "description": w.description})
+    if json_out:
+        print(json.dumps(rows))
+        return
+    table = Table("world", "size (m)", "start (x, y, yaw deg)", "goals 1, 2, 3", "structures")
+    for r in rows:
+        table.add_row(r["name"], "{:g} x {:g}".format(*r["size_m"]),
+                      "({:g}, {:g}, {:g})".format(*r["start"]),
+                      "  ".join("({:g}, {:g})".format(*g) for g in r["goals"]),
+                      str(r["structures"]))
+    out.print(table)
+
+
+@app.command(rich_help_panel="Run")
+def drive(
+    env: Annotated[str, typer.Argument(callback=_check_world,
+                                       help="world name (vmnav worlds) or a world .toml file")],
+    route: Annotated[str, typer.Option(help="explore, goal1, goal2 or goal3 (a straight line)")]
+    = "explore",
+    pose_source: Annotated[str, typer.Option(help="truth: guidance on sim/truth (no SLAM)")]
+    = "truth",
+    runner: Annotated[str, typer.Option(callback=_check_runner, help=RUNNER_HELP)] = "zenoh",
+    seed: Annotated[int, typer.Option(min=0, help="master seed")] = 0,
+    record: Annotated[Path | None, typer.Option(help="MCAP file to write "
+                                                "[default: recordings/drive-<env>-<seed>.mcap]")]
+    = None,
+    max_sim_time: Annotated[float, typer.Option(min=0.1, help="simulated seconds at most")]
+    = 3600.0,
+    config: Annotated[Path | None, typer.Option(help="TOML or JSON config file")] = None,
+    json_out: Annotated[bool, typer.Option("--json", help="print a JSON summary last")] = False,
+) -> None:
+    """Drive a route of ENV in closed loop (sim + guidance/control) and record it."""
+    import numpy as np
+
+    from vmnav.services.control.service import route_of
+    from vmnav.shared.analysis import (
+        cross_track_errors,
+        dead_reckoning_error,
+        error_at_distance,
+        load_run,
+    )
+    from vmnav.shared.config import load_config
+    from vmnav.shared.wiring import graph
+    from vmnav.shared.world import load_world
+
+    if route not in ("explore", "goal1", "goal2", "goal3"):
+        raise typer.BadParameter("use explore, goal1, goal2 or goal3", param_hint="--route")
+    if pose_source not in ("truth", "slam"):
+        raise typer.BadParameter("use truth or slam", param_hint="--pose-source")
+    if pose_source == "slam":
+        raise VmnavError("--pose-source slam needs the SLAM service, which has not landed yet; "
+                         "use --pose-source truth")
+    cfg = load_config(config, run={"seed": seed, "max_sim_time_s": max_sim_time},
+                      mission={"world": env, "route": route},
+                      control={"pose_source": "sim/truth"})
+    name = Path(env).stem
+    record = record or Path("recordings") / f"drive-{name}-{seed}.mcap"
+    result = _run_with_progress("drive", graph("drive"), cfg, runner, record)
+    run = load_run(record)
+    world = load_world(env)
+    xte = cross_track_errors(run.truth.xy[::10], route_of(world, cfg.mission))
+    status = result.status
+    summary = {
+        "env": name, "route": route, "runner": runner, "seed": seed,
+        "state": status.state if status else "none", "reason": status.reason if status else "",
+        "sim_time_s": result.end_ns / 1e9, "distance_m": run.truth.length_m,
+        "cross_track_mean_m": float(np.mean(xte)), "cross_track_max_m": float(np.max(xte)),
+        "dead_reckoning_error_at_100m_m": error_at_distance(*dead_reckoning_error(run), 100.0),
+        "dead_reckoning_error_max_m": float(max(dead_reckoning_error(run)[1], default=0.0)),
+        "recording": str(record),
+    }
+    console.print(
+        f"[bold]{summary['state']}[/] {summary['reason']} after {summary['sim_time_s']:.0f} s "
+        f"simulated, {summary['distance_m']:.0f} m; cross-track mean "
+        f"{summary['cross_track_mean_m']:.2f} m, max {summary['cross_track_max_m']:.2f} m; "
+        f"dead reckoning is {summary['dead_reckoning_error_at_100m_m']:.1f} m off after 100 m, "
+        f"{summary['dead_reckoning_error_max_m']:.1f} m at worst; "
+        f"recorded to {record}")
+    if json_out:
+        print(json.dumps(summary))
+
+
+@app.command(rich_help_panel="Recordings")
+def plot(
+    file: Annotated[Path, typer.Argument(help="an MCAP recording of a drive or a mission")],
+    out_png: Annotated[Path | None, typer.Option("--out", help="PNG to write "
+                                                 "[default: beside FILE]")] = None,
+    allow_truncated: Annotated[bool, typer.Option(help="draw the readable part of a file "
+                                                  "cut short")] = False,
+) -> None:
+    """Draw a recording: structures, true path, estimated path when present, sonar coverage."""
+    from vmnav.cli.plots import plot_run
+    from vmnav.shared.analysis import load_run
+    from vmnav.shared.errors import RecordingError
+    from vmnav.shared.recording import inspect as inspect_recording
+    from vmnav.shared.world import load_world
+
+    inspect_recording(file, allow_truncated)  # a bad file fails here with its one-line error
+    run = load_run(file, allow_truncated)
+    if run.config is None or len(run.truth.xy) == 0:
+        raise RecordingError(f"{file}: no vmnav config or no sim/truth in it: nothing to draw")
+    png = plot_run(run, load_world(run.config.mission.world), out_png or file.with_suffix(".png"))
+    console.print(f"wrote {png}")
+
+
 @app.command(rich_help_panel="Run")
 def service(
     name: Annotated[str, typer.Argument(help="the service to run, e.g. recorder")],

@@ -1,0 +1,111 @@
+"""Offline evaluation of recordings: what a run did, measured against the truth it recorded.
+
+Nothing here runs inside a service: these are the numbers summaries, plots and reports show.
+"""
+
+from __future__ import annotations
+
+import json
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+from shapely.geometry import LineString, Point
+
+from vmnav.shared import topics
+from vmnav.shared.config import VmnavConfig, config_from_json
+from vmnav.shared.recording import iter_envelopes, read_metadata
+
+
+@dataclass
+class Track:
+    stamps_ns: np.ndarray
+    xy: np.ndarray  # (N, 2)
+    yaw: np.ndarray
+
+    @property
+    def length_m(self) -> float:
+        return float(np.hypot(*np.diff(self.xy, axis=0).T).sum()) if len(self.xy) > 1 else 0.0
+
+
+@dataclass
+class RunData:
+    config: VmnavConfig | None
+    truth: Track
+    estimate: Track | None
+    dvl: np.ndarray  # (N, 3): stamp_ns, u, v
+    imu: np.ndarray  # (N, 3): stamp_ns, yaw, yaw_rate
+    sonar_poses: np.ndarray  # (N, 3): truth x, y, yaw at each sonar image
+    collided: bool
+
+
+def recorded_config(path: Path) -> VmnavConfig | None:
+    meta = read_metadata(path).get("vmnav.config")
+    return config_from_json(meta["json"]) if meta else None
+
+
+def load_run(path: Path, allow_truncated: bool = False) -> RunData:
+    truth, est, dvl, imu, sonar_t = [], [], [], [], []
+    collided = False
+    for env in iter_envelopes(path, allow_truncated):
+        if env.topic == topics.SIM_TRUTH:
+            m = json.loads(env.payload)
+            truth.append((env.stamp_ns, m["x_m"], m["y_m"], m["yaw_rad"]))
+            collided |= bool(m.get("collided"))
+        elif env.topic == topics.SLAM_POSE:
+            m = json.loads(env.payload)
+            est.append((env.stamp_ns, m["x_m"], m["y_m"], m["yaw_rad"]))
+        elif env.topic == topics.DVL:
+            m = json.loads(env.payload)
+            dvl.append((env.stamp_ns, m["u_mps"], m["v_mps"]))
+        elif env.topic == topics.IMU:
+            m = json.loads(env.payload)
+            imu.append((env.stamp_ns, m["yaw_rad"], m["yaw_rate_radps"]))
+        elif env.topic == topics.SONAR:
+            sonar_t.append(env.stamp_ns)
+
+    def track(rows: list) -> Track:
+        a = np.array(rows, dtype=float).reshape(-1, 4)
+        return Track(a[:, 0].astype(np.int64), a[:, 1:3], a[:, 3])
+
+    t = track(truth)
+    poses = np.zeros((0, 3))
+    if len(t.stamps_ns) and sonar_t:
+        idx = np.clip(np.searchsorted(t.stamps_ns, sonar_t), 0, len(t.stamps_ns) - 1)
+        poses = np.column_stack([t.xy[idx], t.yaw[idx]])
+    return RunData(recorded_config(path), t, track(est) if est else None,
+                   np.array(dvl, dtype=float).reshape(-1, 3),
+                   np.array(imu, dtype=float).reshape(-1, 3), poses, collided)
+
+
+def dead_reckoning(dvl: np.ndarray, imu: np.ndarray, start_xy: np.ndarray) -> np.ndarray:
+    """Position from DVL velocities rotated by the latest IMU heading (simple integration; the
+    SLAM service's EKF does this properly). Returns (N, 2) at the DVL stamps."""
+    idx = np.clip(np.searchsorted(imu[:, 0], dvl[:, 0], side="right") - 1, 0, len(imu) - 1)
+    yaw = imu[idx, 1]
+    dt = np.diff(dvl[:, 0], prepend=dvl[0, 0]) / 1e9
+    vx = np.cos(yaw) * dvl[:, 1] - np.sin(yaw) * dvl[:, 2]
+    vy = np.sin(yaw) * dvl[:, 1] + np.cos(yaw) * dvl[:, 2]
+    return start_xy + np.column_stack([np.cumsum(vx * dt), np.cumsum(vy * dt)])
+
+
+def cross_track_errors(xy: np.ndarray, route: np.ndarray) -> np.ndarray:
+    """Distance of each position from the route polyline."""
+    line = LineString(route)
+    return np.array([line.distance(Point(p)) for p in xy])
+
+
+def dead_reckoning_error(run: RunData) -> tuple[np.ndarray, np.ndarray]:
+    """(distance travelled, dead-reckoning position error) at every DVL sample, in metres."""
+    if len(run.dvl) < 2 or len(run.imu) < 1 or len(run.truth.xy) < 2:
+        return np.zeros(0), np.zeros(0)
+    dr = dead_reckoning(run.dvl, run.imu, run.truth.xy[0])
+    idx = np.clip(np.searchsorted(run.truth.stamps_ns, run.dvl[:, 0]), 0, len(run.truth.xy) - 1)
+    along = np.concatenate([[0.0], np.cumsum(np.hypot(*np.diff(run.truth.xy, axis=0).T))])
+    return along[idx], np.hypot(*(dr - run.truth.xy[idx]).T)
+
+
+def error_at_distance(distance: np.ndarray, error: np.ndarray, at_m: float) -> float:
+    """The error once `at_m` metres have been travelled (nan if the run is shorter)."""
+    k = int(np.searchsorted(distance, at_m))
+    return float(error[k]) if k < len(error) else float("nan")
