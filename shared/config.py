@@ -171,8 +171,8 @@ class ControlConfig(_Section):
     surge_ki: float = Field(150.0, ge=0, description="N per m")
     sway_kp: float = Field(1500.0, ge=0, description="N per m/s")
     sway_ki: float = Field(150.0, ge=0)
-    yaw_kp: float = Field(3000.0, ge=0, description="N m per rad/s")
-    yaw_ki: float = Field(300.0, ge=0)
+    yaw_kp: float = Field(5000.0, ge=0, description="N m per rad/s")
+    yaw_ki: float = Field(200.0, ge=0)
     integral_limit: float = Field(2.0, gt=0, description="anti-windup bound on each integral")
 
 

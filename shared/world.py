@@ -176,10 +176,13 @@ def load_world(name_or_path: str) -> World:
         loc = [p for p in err["loc"] if p not in ("polygon", "circle", "piles")]
         field = ".".join(str(p) if isinstance(p, str) else f"[{p}]" for p in loc)
         field = field.replace(".[", "[")
+        msg = err["msg"].removeprefix("Value error, ")
+        if not loc:  # a whole-world check: its message starts with the field it is about
+            named = re.match(r"[a-z_]+", msg)
+            loc = [named.group(0)] if named else []
         line = _line_of(text, loc)
         where = f"{path} line {line}" if line else str(path)
-        msg = err["msg"].removeprefix("Value error, ")
-        raise WorldError(f"{where}: {field or 'file'}: {msg}") from None
+        raise WorldError(f"{where}: {field + ': ' if field else ''}{msg}") from None
 
 
 def _line_of(text: str, loc: list[object]) -> int | None:
