@@ -2,6 +2,7 @@
 #
 #   docker compose up                 # runs the toy demo as run "compose"
 #   VMNAV_RUN_ID=trial7 docker compose up
+#   docker compose --profile drive up # the AUV: sim + guidance/control, launched by `vmnav drive`
 #
 # The launcher only coordinates (--attach); every service joins the router through
 # deploy/zenoh-peer.json5. The recorder writes ./recordings/<run id>.mcap on the host.
@@ -48,4 +49,24 @@ services:
   recorder:
     <<: *vmnav
     command: ["vmnav", "service", "recorder", "--namespace", "${VMNAV_RUN_ID:-compose}",
+              "--zenoh-config", "/etc/vmnav/zenoh.json5"]
+
+  # the AUV (docker compose --profile drive up): sim, guidance/control and the recorder above
+  drive-launcher:
+    <<: *vmnav
+    profiles: [drive]
+    command: ["vmnav", "drive", "marina", "--attach", "--run-id", "${VMNAV_RUN_ID:-compose}",
+              "--zenoh-config", "/etc/vmnav/zenoh.json5",
+              "--record", "recordings/${VMNAV_RUN_ID:-compose}.mcap"]
+
+  sim:
+    <<: *vmnav
+    profiles: [drive]
+    command: ["vmnav", "service", "sim", "--namespace", "${VMNAV_RUN_ID:-compose}",
+              "--zenoh-config", "/etc/vmnav/zenoh.json5"]
+
+  control:
+    <<: *vmnav
+    profiles: [drive]
+    command: ["vmnav", "service", "control", "--namespace", "${VMNAV_RUN_ID:-compose}",
               "--zenoh-config", "/etc/vmnav/zenoh.json5"]

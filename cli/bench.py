@@ -5,6 +5,7 @@ Figures are medians over repeated runs; wall time is measured here only, never a
 
 from __future__ import annotations
 
+import os
 import queue
 import statistics
 import subprocess
@@ -108,3 +109,58 @@ def bench_bus(ticks: int, repeats: int, messages: int, console: Console) -> dict
 
 if __name__ == "__main__":  # the publisher process of `throughput`
     _publisher(sys.argv[1], int(sys.argv[2]), int(sys.argv[3]))
+
+
+def bench_sim(world: str, sim_seconds: float, repeats: int, console: Console) -> dict[str, Any]:
+    """The simulator core alone on one thread: real-time factor of full ticks (vehicle, DVL,
+    IMU, sonar, message encoding), vehicle steps/s, sonar images/s."""
+    import numpy as np
+    from threadpoolctl import threadpool_limits
+
+    from vmnav.services.sim import vehicle
+    from vmnav.services.sim.service import make
+    from vmnav.shared import topics
+    from vmnav.shared.bus import Envelope
+    from vmnav.shared.messages import Thrust
+    from vmnav.shared.wiring import RunContext
+
+    cfg = load_config(mission={"world": world})
+    ctx = RunContext("bench", cfg, ("sim",), None, {})
+    thrust = Envelope.wrap(topics.THRUST, 0, Thrust(surge_n=700.0, sway_n=0.0, yaw_nm=60.0))
+    factors, steps, images = [], [], []
+    cpus = os.sched_getaffinity(0) if hasattr(os, "sched_getaffinity") else None
+    if cpus:  # one core for real: open3d's ray casting has thread pools of its own
+        os.sched_setaffinity(0, {min(cpus)})
+    with threadpool_limits(1):
+        for i in range(repeats):
+            sim = make("sim", ctx)
+            sim.step(0, [thrust])
+            ticks = round(sim_seconds * cfg.run.tick_hz)
+            t0 = time.perf_counter()
+            for k in range(1, ticks + 1):
+                sim.step(k * cfg.run.tick_ns, [])
+            factors.append(sim_seconds / (time.perf_counter() - t0))
+            state, tau, n = np.array([50.0, 50.0, 0, 1.0, 0, 0.1]), np.array([700.0, 0, 60]), 5000
+            t0 = time.perf_counter()
+            for _ in range(n):
+                state = vehicle.step(sim.m.params, state, tau, 0.02)
+            steps.append(n / (time.perf_counter() - t0))
+            t0 = time.perf_counter()
+            for j in range(200):
+                sim.m.sonar.render(*sim.state[:2], j * 0.03)
+            images.append(200 / (time.perf_counter() - t0))
+            console.print(f"sim run {i + 1}/{repeats}: {factors[-1]:.0f}x real time")
+    if cpus:
+        os.sched_setaffinity(0, cpus)
+    results = {
+        "world": world, "repeats": repeats, "sim_seconds": sim_seconds,
+        "real_time_factor": statistics.median(factors),
+        "vehicle_steps_per_s": statistics.median(steps),
+        "sonar_images_per_s": statistics.median(images),
+    }
+    table = Table("figure", "median", title=f"vmnav bench sim ({world}, {repeats} repeats)")
+    table.add_row("real-time factor, full sim (one core)", f"{results['real_time_factor']:.0f}x")
+    table.add_row("vehicle RK4 steps/s", f"{results['vehicle_steps_per_s']:.0f}")
+    table.add_row("sonar images/s", f"{results['sonar_images_per_s']:.0f}")
+    Console().print(table)
+    return results

@@ -192,6 +192,11 @@ def drive(
     = 3600.0,
     config: Annotated[Path | None, typer.Option(help="TOML or JSON config file")] = None,
     json_out: Annotated[bool, typer.Option("--json", help="print a JSON summary last")] = False,
+    run_id: Annotated[str | None, typer.Option(help="namespace of the run [default: new]")] = None,
+    zenoh_config: Annotated[Path | None, typer.Option(help="Zenoh JSON5 config: join a "
+                                                      "router instead of hosting one")] = None,
+    spawn: Annotated[bool, typer.Option("--spawn/--attach", help="start the service processes; "
+                                        "--attach: they are started elsewhere")] = True,
 ) -> None:
     """Drive a route of ENV in closed loop (sim + guidance/control) and record it."""
     import numpy as np
@@ -216,10 +221,14 @@ def drive(
                          "use --pose-source truth")
     cfg = load_config(config, run={"seed": seed, "max_sim_time_s": max_sim_time},
                       mission={"world": env, "route": route},
-                      control={"pose_source": "sim/truth"})
+                      control={"pose_source": "sim/truth"},
+                      zenoh={"config_file": zenoh_config} if zenoh_config else {})
     name = Path(env).stem
     record = record or Path("recordings") / f"drive-{name}-{seed}.mcap"
-    result = _run_with_progress("drive", graph("drive"), cfg, runner, record)
+    result = _run_with_progress("drive", graph("drive"), cfg, runner, record, run_id, spawn)
+    if not spawn:
+        console.print(f"run {run_id or 'drive'} finished; the recorder wrote {record}")
+        return
     run = load_run(record)
     world = load_world(env)
     xte = cross_track_errors(run.truth.xy[::10], route_of(world, cfg.mission))
@@ -417,6 +426,22 @@ def bench_bus(
     from vmnav.cli.bench import bench_bus as run_bench
 
     results = run_bench(ticks, repeats, messages, console)
+    if json_out:
+        print(json.dumps(results))
+
+
+@bench_app.command("sim")
+def bench_sim(
+    world: Annotated[str, typer.Option(callback=_check_world, help="world to simulate")]
+    = "marina",
+    sim_seconds: Annotated[float, typer.Option(min=1.0, help="simulated seconds per run")] = 120.0,
+    repeats: Annotated[int, typer.Option(min=1, help="repeated runs")] = 5,
+    json_out: Annotated[bool, typer.Option("--json", help="print JSON")] = False,
+) -> None:
+    """Simulator speed on one core: real-time factor, vehicle steps/s, sonar images/s."""
+    from vmnav.cli.bench import bench_sim as run_bench
+
+    results = run_bench(world, sim_seconds, repeats, console)
     if json_out:
         print(json.dumps(results))
 

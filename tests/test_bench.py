@@ -1,0 +1,23 @@
+"""The benchmarks run and report their figures (the figures themselves are never asserted:
+this machine is shared and noisy)."""
+
+from __future__ import annotations
+
+import json
+
+from .conftest import run_cli
+
+
+def test_bench_sim_reports_its_figures():
+    proc = run_cli("bench", "sim", "--repeats", "1", "--sim-seconds", "2", "--json", check=True)
+    figures = json.loads(proc.stdout.strip().splitlines()[-1])
+    assert figures["real_time_factor"] > 0 and figures["sonar_images_per_s"] > 0
+
+
+def test_bench_bus_reports_its_figures():
+    proc = run_cli("bench", "bus", "--ticks", "30", "--repeats", "1", "--messages", "50",
+                   "--json", timeout=300, check=True)
+    figures = json.loads(proc.stdout.strip().splitlines()[-1])
+    for key in ("ticks_per_s_inproc", "ticks_per_s_zenoh", "throughput_1kb_msgs_per_s",
+                "throughput_100kb_mb_per_s", "latency_1kb_ms"):
+        assert figures[key] > 0
