@@ -216,16 +216,15 @@ def drive(
         raise typer.BadParameter("use explore, goal1, goal2 or goal3", param_hint="--route")
     if pose_source not in ("truth", "slam"):
         raise typer.BadParameter("use truth or slam", param_hint="--pose-source")
-    if pose_source == "slam":
-        raise VmnavError("--pose-source slam needs the SLAM service, which has not landed yet; "
-                         "use --pose-source truth")
+    source = "slam/pose" if pose_source == "slam" else "sim/truth"
     cfg = load_config(config, run={"seed": seed, "max_sim_time_s": max_sim_time},
                       mission={"world": env, "route": route},
-                      control={"pose_source": "sim/truth"},
+                      control={"pose_source": source},
                       zenoh={"config_file": zenoh_config} if zenoh_config else {})
     name = Path(env).stem
     record = record or Path("recordings") / f"drive-{name}-{seed}.mcap"
-    result = _run_with_progress("drive", graph("drive"), cfg, runner, record, run_id, spawn)
+    services = graph("explore" if pose_source == "slam" else "drive")
+    result = _run_with_progress("drive", services, cfg, runner, record, run_id, spawn)
     if not spawn:
         console.print(f"run {run_id or 'drive'} finished; the recorder wrote {record}")
         return
@@ -249,6 +248,48 @@ def drive(
         f"dead reckoning is {summary['dead_reckoning_error_at_100m_m']:.1f} m off after 100 m, "
         f"{summary['dead_reckoning_error_max_m']:.1f} m at worst; "
         f"recorded to {record}")
+    if json_out:
+        print(json.dumps(summary))
+
+
+@app.command(rich_help_panel="Run")
+def explore(
+    env: Annotated[str, typer.Argument(callback=_check_world,
+                                       help="world name (vmnav worlds) or a world .toml file")],
+    seed: Annotated[int, typer.Option(min=0, help="master seed")] = 0,
+    out_file: Annotated[Path | None, typer.Option("--out", help="MCAP file to write "
+                                                  "[default: recordings/explore-<env>-<seed>"
+                                                  ".mcap]")] = None,
+    runner: Annotated[str, typer.Option(callback=_check_runner, help=RUNNER_HELP)] = "zenoh",
+    max_sim_time: Annotated[float, typer.Option(min=0.1, help="simulated seconds at most")]
+    = 3600.0,
+    config: Annotated[Path | None, typer.Option(help="TOML or JSON config file")] = None,
+    json_out: Annotated[bool, typer.Option("--json", help="print a JSON summary last")] = False,
+) -> None:
+    """The prior exploration: drive ENV's exploration route with sonar SLAM in the loop
+    (guidance on slam/pose), record it, and report SLAM against the recorded truth."""
+    from vmnav.shared.analysis import slam_report
+    from vmnav.shared.config import load_config
+    from vmnav.shared.wiring import graph
+
+    cfg = load_config(config, run={"seed": seed, "max_sim_time_s": max_sim_time},
+                      mission={"world": env, "route": "explore"},
+                      control={"pose_source": "slam/pose"})
+    name = Path(env).stem
+    out_file = out_file or Path("recordings") / f"explore-{name}-{seed}.mcap"
+    result = _run_with_progress("explore", graph("explore"), cfg, runner, out_file)
+    report = slam_report(out_file)
+    summary = {"env": name, "seed": seed, "runner": runner,
+               "state": result.status.state if result.status else "none",
+               "sim_time_s": result.end_ns / 1e9, **report.to_json(),
+               "recording": str(out_file)}
+    console.print(
+        f"[bold]{summary['state']}[/] after {summary['sim_time_s']:.0f} s simulated, "
+        f"{report.distance_m:.0f} m; {report.keyframes} keyframes, {report.icp_factors} ICP "
+        f"factors, loop closures {report.loops_accepted} accepted / {report.loops_rejected} "
+        f"rejected; position RMSE: SLAM {report.slam_rmse_m:.2f} m, dead reckoning "
+        f"{report.dead_reckoning_rmse_m:.2f} m; worst accepted loop {report.worst_loop_error_m:.2f}"
+        f" m off the truth; mean NEES {report.mean_nees:.2f} (2-DOF); recorded to {out_file}")
     if json_out:
         print(json.dumps(summary))
 

@@ -109,3 +109,74 @@ def error_at_distance(distance: np.ndarray, error: np.ndarray, at_m: float) -> f
     """The error once `at_m` metres have been travelled (nan if the run is shorter)."""
     k = int(np.searchsorted(distance, at_m))
     return float(error[k]) if k < len(error) else float("nan")
+
+
+@dataclass
+class SlamReport:
+    distance_m: float
+    keyframes: int
+    icp_factors: int
+    loops_accepted: int
+    loops_rejected: int
+    slam_rmse_m: float
+    dead_reckoning_rmse_m: float
+    worst_loop_error_m: float  # accepted loop measurement against the truth
+    mean_nees: float  # keyframe positions, 2-DOF (expected value 2)
+
+    def to_json(self) -> dict[str, float]:
+        return {k: (round(v, 4) if isinstance(v, float) else v) for k, v in self.__dict__.items()}
+
+
+def _truth_pose_at(run: RunData, stamps: np.ndarray) -> np.ndarray:
+    idx = np.clip(np.searchsorted(run.truth.stamps_ns, stamps), 0, len(run.truth.xy) - 1)
+    return np.column_stack([run.truth.xy[idx], run.truth.yaw[idx]])
+
+
+def _relative(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Pose of b in a's frame."""
+    c, s = np.cos(a[2]), np.sin(a[2])
+    d = b[:2] - a[:2]
+    return np.array([c * d[0] + s * d[1], -s * d[0] + c * d[1],
+                     (b[2] - a[2] + np.pi) % (2 * np.pi) - np.pi])
+
+
+def slam_report(path: Path, allow_truncated: bool = False) -> SlamReport:
+    """SLAM against the truth of its own recording (the quality figures of the SLAM issue)."""
+    from vmnav.shared.messages import PoseGraph
+
+    run = load_run(path, allow_truncated)
+    graph: PoseGraph | None = None
+    for env in iter_envelopes(path, allow_truncated):
+        if env.topic == topics.SLAM_GRAPH:
+            graph = PoseGraph.decode(env.payload)
+    if graph is None or run.estimate is None:
+        raise ValueError(f"{path} has no slam/graph: not a SLAM run")
+    est = run.estimate
+    truth_at_est = _truth_pose_at(run, est.stamps_ns)
+    slam_rmse = float(np.sqrt(np.mean(np.sum((est.xy - truth_at_est[:, :2]) ** 2, axis=1))))
+    distance, dr_err = dead_reckoning_error(run)
+    dr_rmse = float(np.sqrt(np.mean(dr_err**2))) if len(dr_err) else float("nan")
+    stamps = np.array(graph.stamps_ns)
+    truth_kf = _truth_pose_at(run, stamps)
+    key_index = {k: i for i, k in enumerate(graph.keys)}
+    worst = 0.0
+    for f in graph.factors:
+        if f.kind == "loop":
+            j, i = key_index[f.keys[0]], key_index[f.keys[1]]
+            true_rel = _relative(truth_kf[j], truth_kf[i])
+            worst = max(worst, float(np.hypot(*(np.array(f.measurement[:2]) - true_rel[:2]))))
+    nees = []
+    for pose, cov, truth in zip(graph.poses, graph.covariances, truth_kf, strict=True):
+        c = np.reshape(cov, (3, 3))
+        ct, st = np.cos(pose[2]), np.sin(pose[2])
+        R = np.array([[ct, -st], [st, ct]])
+        pos_cov = R @ c[:2, :2] @ R.T  # GTSAM's body frame to map
+        e = np.array(pose[:2]) - truth[:2]
+        nees.append(float(e @ np.linalg.solve(pos_cov, e)))
+    kinds = [f.kind for f in graph.factors]
+    return SlamReport(
+        distance_m=run.truth.length_m, keyframes=len(graph.keys),
+        icp_factors=kinds.count("icp"), loops_accepted=kinds.count("loop"),
+        loops_rejected=graph.loops_rejected, slam_rmse_m=slam_rmse,
+        dead_reckoning_rmse_m=dr_rmse, worst_loop_error_m=worst,
+        mean_nees=float(np.mean(nees)) if nees else float("nan"))

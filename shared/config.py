@@ -176,6 +176,64 @@ class ControlConfig(_Section):
     integral_limit: float = Field(2.0, gt=0, description="anti-windup bound on each integral")
 
 
+Sigmas3 = tuple[float, float, float]
+
+
+class CfarConfig(_Section):
+    """SOCA-CFAR along range in each beam (smallest-of cell averaging: robust next to walls)."""
+
+    training_cells: int = Field(12, ge=1, description="per side")
+    guard_cells: int = Field(3, ge=0, description="per side")
+    false_alarm_rate: float = Field(1e-3, gt=0, lt=1)
+    intensity_floor: int = Field(60, ge=0, le=255, description="ignore cells below this")
+
+
+class SlamConfig(_Section):
+    """Sonar SLAM (Bruce, Wang et al. JOE 2022, as summarised in the paper's Sec. IV-A)."""
+
+    cfar: CfarConfig = CfarConfig()
+    voxel_m: float = Field(0.3, gt=0, description="feature point down-sampling")
+    outlier_radius_m: float = Field(1.0, gt=0)
+    outlier_min_neighbors: int = Field(2, ge=0)
+    keyframe_distance_m: float = Field(3.0, gt=0, description="Bruce: every 3-4 m ...")
+    keyframe_angle_deg: float = Field(30.0, gt=0, description="... or 30 deg")
+    prior_sigmas: Sigmas3 = Field((0.1, 0.1, 0.01), description="start pose: m, m, rad")
+    odometry_sigmas: Sigmas3 = Field((0.2, 0.2, 0.02), description="Bruce: m, m, rad")
+    icp_sigmas: Sigmas3 = Field((0.1, 0.1, 0.01), description="Bruce: m, m, rad")
+    sequential_keyframes: int = Field(3, ge=1, description="match against the previous few")
+    icp_max_distance_m: float = Field(1.5, gt=0, description="correspondence distance")
+    icp_min_fitness: float = Field(0.5, gt=0, le=1, description="overlap needed to accept")
+    icp_min_points: int = Field(20, ge=3)
+    icp_max_correction_m: float = Field(1.0, gt=0, description="reject matches farther off")
+    icp_max_correction_deg: float = Field(8.0, gt=0)
+    loop_search_radius_m: float = Field(15.0, gt=0)
+    loop_min_separation: int = Field(15, ge=1, description="keyframes between loop ends")
+    loop_candidates: int = Field(2, ge=1, description="closest candidates tried per keyframe")
+    loop_max_heading_deg: float = Field(60.0, gt=0, description="candidates only from "
+                                        "similar headings")
+    loop_submap_keyframes: int = Field(3, ge=0, description="old keyframes each side in the "
+                                       "loop target")
+    loop_search_m: float = Field(4.0, ge=0, description="sampled search half-width, m")
+    loop_search_step_m: float = Field(0.5, gt=0)
+    loop_search_deg: float = Field(10.0, ge=0)
+    loop_search_step_deg: float = Field(2.5, gt=0)
+    loop_min_fitness: float = Field(0.6, gt=0, le=1)
+    loop_min_points: int = Field(40, ge=3)
+    loop_covariance_inflation: float = Field(10.0, ge=1, description="match covariances "
+                                             "(ICP and loops): sonar points are not "
+                                             "independent: inflate the match covariance")
+    pcm_chi2: float = Field(11.34, gt=0, description="chi2(0.99, 3), Bruce's PCM threshold")
+    pcm_min_clique: int = Field(2, ge=1, description="consistent loops needed to accept")
+    pcm_window: int = Field(10, ge=1, description="keyframes a candidate waits for partners")
+    robust_kernel: str = Field("cauchy:1.0", description="for loop factors; '' for none")
+    occupancy_resolution_m: float = Field(0.2, gt=0, description="paper: 0.2 m")
+    occupancy_hit: float = Field(0.85, gt=0, description="log-odds added at a return")
+    occupancy_miss: float = Field(0.4, gt=0, description="log-odds removed along a beam")
+    occupancy_clamp: float = Field(5.0, gt=0)
+    occupancy_free_step_m: float = Field(0.6, gt=0, description="free-space sample spacing")
+    occupancy_margin_m: float = Field(20.0, ge=0, description="grid extends past the world")
+
+
 class MissionConfig(_Section):
     world: str = Field("marina", description="built-in world name or a world .toml file")
     route: str = Field("explore", description="'explore' or 'goal1' / 'goal2' / 'goal3'")
@@ -194,6 +252,7 @@ class VmnavConfig(BaseSettings):
     toy: ToyConfig = ToyConfig()
     sim: SimConfig = SimConfig()
     control: ControlConfig = ControlConfig()
+    slam: SlamConfig = SlamConfig()
     mission: MissionConfig = MissionConfig()
 
     def with_overrides(self, **sections: dict[str, Any]) -> VmnavConfig:

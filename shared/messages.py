@@ -252,6 +252,7 @@ class PoseGraph(JsonMessage):
     poses: tuple[Vec3, ...]
     covariances: tuple[Mat3, ...]
     factors: tuple[Factor, ...]
+    loops_rejected: int = 0  # loop-closure candidates PCM or overlap turned down so far
 
 
 def _packed_fields(names: tuple[str, ...], numeric_type: int, size: int) -> list[Any]:
@@ -323,7 +324,8 @@ class KeyframeScan(ProtoMessage):
 
 @dataclass(frozen=True, eq=False)
 class OccupancyGrid(ProtoMessage):
-    """Log-odds occupancy grid in `map` as a Foxglove Grid (field `log_odds`, float32).
+    """Occupancy grid in `map` as a Foxglove Grid with one int8 field `occupancy`: the
+    probability of occupancy in percent (0..100), -1 where nothing was observed (ROS convention).
 
     Cell (row i, column j) covers x in origin_x + [j, j+1) * resolution, y likewise with i.
     """
@@ -332,22 +334,22 @@ class OccupancyGrid(ProtoMessage):
     stamp_ns: int
     origin_xy: tuple[float, float]
     resolution_m: float
-    log_odds: np.ndarray  # (rows, cols) float32
+    occupancy: np.ndarray  # (rows, cols) int8
 
     def to_proto(self) -> Any:
-        grid = np.ascontiguousarray(self.log_odds, dtype="<f4")
+        grid = np.ascontiguousarray(self.occupancy, dtype=np.int8)
         rows, cols = grid.shape
         msg = Grid(frame_id="map", column_count=cols, cell_size=_vec2(self.resolution_m),
-                   cell_stride=4, row_stride=4 * cols, data=grid.tobytes())
+                   cell_stride=1, row_stride=cols, data=grid.tobytes())
         _set_stamp(msg, self.stamp_ns)
         _pose_xy_yaw(msg.pose, self.origin_xy[0], self.origin_xy[1], 0.0)
-        msg.fields.extend(_packed_fields(("log_odds",), PackedElementField.FLOAT32, 4))
+        msg.fields.extend(_packed_fields(("occupancy",), PackedElementField.INT8, 1))
         return msg
 
     @classmethod
     def from_proto(cls, proto: Any) -> Self:
         cols = proto.column_count
-        data = np.frombuffer(proto.data, dtype="<f4")
+        data = np.frombuffer(proto.data, dtype=np.int8)
         grid = data.reshape(-1, cols) if cols else data.reshape(0, 0)
         origin = (proto.pose.position.x, proto.pose.position.y)
         return cls(_stamp_of(proto), origin, proto.cell_size.x, grid.copy())

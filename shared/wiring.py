@@ -39,6 +39,7 @@ SERVICES: dict[str, ServiceSpec] = {
         ServiceSpec("recorder", "vmnav.services.recorder.service:make", flush=True),
         ServiceSpec("sim", "vmnav.services.sim.service:make", CLOCK_MASTER_PHASE),
         ServiceSpec("control", "vmnav.services.control.service:make"),
+        ServiceSpec("slam", "vmnav.services.slam.service:make"),
     )
 }
 
@@ -47,6 +48,8 @@ GRAPHS: dict[str, tuple[str, ...]] = {
     "toy": ("toy-plant", "toy-controller", "recorder"),
     # the AUV driven along a route on a chosen pose source (`vmnav drive`)
     "drive": ("sim", "control", "recorder"),
+    # the prior exploration: the route driven on SLAM's pose (`vmnav explore`)
+    "explore": ("sim", "slam", "control", "recorder"),
     # six services for `vmnav bench bus`
     "bench": ("toy-plant", "toy-controller", "toy-load-1", "toy-load-2", "toy-load-3", "recorder"),
 }

@@ -103,7 +103,7 @@ def test_drive_errors_are_one_line(tmp_path):
     proc = run_cli("drive", "atlantis")
     assert proc.returncode == 2 and "built-in worlds" in proc.stderr
     assert "Traceback" not in proc.stderr
-    proc = run_cli("drive", str(POOL), "--pose-source", "slam")
-    assert proc.returncode == 1 and "SLAM" in proc.stderr and "Traceback" not in proc.stderr
+    proc = run_cli("drive", str(POOL), "--pose-source", "gps")
+    assert proc.returncode == 2 and "truth or slam" in proc.stderr
     proc = run_cli("plot", str(tmp_path / "missing.mcap"))
     assert proc.returncode == 1 and "no such file" in proc.stderr

@@ -1,0 +1,293 @@
+"""The sonar SLAM service. It consumes only sensor topics, never `sim/truth`.
+
+inputs:  sensors/dvl, sensors/imu, sensors/sonar
+outputs: slam/pose (every tick), and per keyframe slam/graph, slam/scan, slam/occupancy,
+         slam/timing (wall time of the keyframe update)
+
+Per keyframe (every `keyframe_distance_m` or `keyframe_angle_deg` of dead-reckoned motion):
+  1. the sonar features since the last keyframe, carried into the new keyframe's frame by dead
+     reckoning, are its scan;
+  2. an odometry factor from dead reckoning, and an ICP factor when the scan matches the previous
+     keyframes' scans well enough (else the odometry factor stands alone);
+  3. iSAM2 update;
+  4. loop-closure candidates: keyframes within the search radius, matched by sampled search and
+     ICP, kept when they overlap enough, accepted by PCM;
+  5. the occupancy submap of the keyframe, the whole map rebuilt when a loop closes.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+
+import gtsam
+import numpy as np
+
+from vmnav.services.slam import features, registration
+from vmnav.services.slam.backend import Backend, world_covariance
+from vmnav.services.slam.ekf import DeadReckoning
+from vmnav.services.slam.occupancy import DeformableOccupancy
+from vmnav.services.slam.pcm import LoopCandidate, consistent, max_clique
+from vmnav.shared import topics
+from vmnav.shared.bus import Envelope
+from vmnav.shared.config import SlamConfig
+from vmnav.shared.messages import Factor, KeyframeScan, PoseEstimate, PoseGraph, Timing
+
+
+def _pose(p: gtsam.Pose2) -> tuple[float, float, float]:
+    return (p.x(), p.y(), p.theta())
+
+
+def _cov9(c: np.ndarray) -> tuple[float, ...]:
+    return tuple(float(v) for v in np.asarray(c).reshape(9))
+
+
+@dataclass
+class Keyframe:
+    key: int
+    stamp_ns: int
+    dr: gtsam.Pose2  # dead-reckoned pose at the keyframe
+    points: np.ndarray  # cleaned features, keyframe frame
+    free: np.ndarray
+    hits: np.ndarray
+
+
+@dataclass
+class Pending:
+    """What the sonar saw since the last keyframe, each image with its dead-reckoned pose."""
+
+    scans: list[tuple[gtsam.Pose2, np.ndarray, np.ndarray, np.ndarray]] = field(
+        default_factory=list)
+
+
+class Slam:
+    inputs = (topics.DVL, topics.IMU, topics.SONAR)
+
+    def __init__(self, name: str, cfg: SlamConfig, dr: DeadReckoning,
+                 occupancy: DeformableOccupancy) -> None:
+        self.name, self.cfg, self.dr, self.occupancy = name, cfg, dr, occupancy
+        self.outputs = (topics.SLAM_POSE, topics.SLAM_GRAPH, topics.SLAM_SCAN,
+                        topics.SLAM_OCCUPANCY, topics.timing(name))
+        self.backend = Backend()
+        self.keyframes: list[Keyframe] = []
+        self.pending = Pending()
+        self.candidates: list[LoopCandidate] = []
+        self.accepted: list[LoopCandidate] = []
+        self.rejected = 0
+        self.icp_accepted = 0
+        self.marginals: dict[int, np.ndarray] = {}
+        self._odo_cov = np.diag(np.square(cfg.odometry_sigmas))
+
+    # -- inputs
+
+    def _on_sonar(self, env: Envelope, out: list[Envelope]) -> None:
+        msg = env.decode()
+        rows, cols, _ = features.detections(msg, self.cfg.cfar)
+        points = features.polar_to_xy(msg, rows, cols)
+        free, hits = features.free_space(msg, rows, cols, self.cfg.occupancy_free_step_m)
+        dr = gtsam.Pose2(*self.dr.pose)
+        self.pending.scans.append((dr, points, free, hits))
+        if self._keyframe_due(dr):
+            wall0 = time.perf_counter()
+            self._keyframe(env.stamp_ns, dr, out)
+            out.append(Envelope.wrap(topics.timing(self.name), env.stamp_ns,
+                                     Timing(name="keyframe", wall_s=time.perf_counter() - wall0)))
+
+    def _keyframe_due(self, dr: gtsam.Pose2) -> bool:
+        if not self.keyframes:
+            return True
+        delta = self.keyframes[-1].dr.between(dr)
+        return (math.hypot(delta.x(), delta.y()) >= self.cfg.keyframe_distance_m
+                or abs(delta.theta()) >= math.radians(self.cfg.keyframe_angle_deg))
+
+    # -- keyframes
+
+    def _gather(self, dr: gtsam.Pose2) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        pts, free, hits = [], [], []
+        for pose, p, f, h in self.pending.scans:
+            rel = _pose(dr.between(pose))
+            pts.append(registration.transform(p, rel))
+            free.append(registration.transform(f, rel))
+            hits.append(registration.transform(h, rel))
+        self.pending = Pending()
+        cfg = self.cfg
+        cleaned = features.clean(np.vstack(pts), cfg.voxel_m, cfg.outlier_radius_m,
+                                 cfg.outlier_min_neighbors)
+        return cleaned, np.vstack(free), np.vstack(hits)
+
+    def _submap(self, keys: range, frame: gtsam.Pose2) -> np.ndarray:
+        """Points of keyframes `keys`, in the frame of pose `frame` (current estimates)."""
+        parts = [registration.transform(self.keyframes[k].points,
+                                        _pose(frame.between(self.backend.pose(k))))
+                 for k in keys if len(self.keyframes[k].points)]
+        return np.vstack(parts) if parts else np.zeros((0, 2))
+
+    def _keyframe(self, stamp_ns: int, dr: gtsam.Pose2, out: list[Envelope]) -> None:
+        cfg = self.cfg
+        key = len(self.keyframes)
+        points, free, hits = self._gather(dr)
+        kf = Keyframe(key, stamp_ns, dr, points, free, hits)
+        self.keyframes.append(kf)
+        if key == 0:
+            self.backend.add_keyframe(0, dr)
+            self.backend.add(Factor(kind="prior", keys=(0,), measurement=_pose(dr),
+                                    covariance=_cov9(np.diag(np.square(cfg.prior_sigmas)))))
+        else:
+            prev = self.keyframes[key - 1]
+            odometry = prev.dr.between(dr)
+            self.backend.add_keyframe(key, self.backend.pose(key - 1).compose(odometry))
+            self.backend.add(Factor(kind="odometry", keys=(key - 1, key),
+                                    measurement=_pose(odometry), covariance=_cov9(self._odo_cov)))
+            self._sequential_match(key, odometry)
+        self.backend.update()
+        closed = self._loop_closures(key)
+        if closed:
+            self.backend.update(extra_iterations=2)
+        self._publish(kf, closed, out)
+
+    def _sequential_match(self, key: int, odometry: gtsam.Pose2) -> None:
+        cfg = self.cfg
+        source = self.keyframes[key].points
+        first = max(0, key - cfg.sequential_keyframes)
+        target = self._submap(range(first, key), self.backend.pose(key - 1))
+        if len(source) < cfg.icp_min_points or len(target) < cfg.icp_min_points:
+            return
+        match = registration.icp(source, target, _pose(odometry), cfg.icp_max_distance_m)
+        correction = odometry.between(gtsam.Pose2(*match.pose))
+        if (match.fitness >= cfg.icp_min_fitness and match.inliers >= cfg.icp_min_points
+                and math.hypot(correction.x(), correction.y()) <= cfg.icp_max_correction_m
+                and abs(correction.theta()) <= math.radians(cfg.icp_max_correction_deg)):
+            self.icp_accepted += 1
+            self.backend.add(Factor(kind="icp", keys=(key - 1, key), measurement=match.pose,
+                                    covariance=_cov9(self._match_cov(source, target, match))))
+
+    def _loop_closures(self, key: int) -> bool:
+        cfg = self.cfg
+        here = self.backend.pose(key)
+        source = self.keyframes[key].points
+        if len(source) >= cfg.loop_min_points:
+            max_turn = math.radians(cfg.loop_max_heading_deg)
+            near = sorted(
+                (math.hypot(*(self.backend.pose(j).translation() - here.translation())), j)
+                for j in range(0, key - cfg.loop_min_separation + 1)
+                # a forward-looking sonar sees the same faces only from similar headings
+                if abs(self.backend.pose(j).between(here).theta()) <= max_turn
+            )
+            for dist, j in near[: cfg.loop_candidates]:
+                if dist > cfg.loop_search_radius_m:
+                    break
+                cand = self._match_loop(key, j, source)
+                if cand is not None:
+                    self.candidates.append(cand)
+        return self._pcm(key)
+
+    def _match_loop(self, key: int, j: int, source: np.ndarray) -> LoopCandidate | None:
+        cfg = self.cfg
+        old = self.backend.pose(j)
+        span = cfg.loop_submap_keyframes
+        target = self._submap(range(max(0, j - span), min(key - cfg.loop_min_separation + 1,
+                                                          j + span + 1)), old)
+        if len(target) < cfg.loop_min_points:
+            return None
+        guess = _pose(old.between(self.backend.pose(key)))
+        start, _ = registration.sampled_search(
+            source, target, guess, cfg.loop_search_m, cfg.loop_search_step_m,
+            math.radians(cfg.loop_search_deg), math.radians(cfg.loop_search_step_deg),
+            cfg.icp_max_distance_m)
+        match = registration.icp(source, target, start, cfg.icp_max_distance_m)
+        if match.fitness < cfg.loop_min_fitness or match.inliers < cfg.loop_min_points:
+            return None
+        return LoopCandidate(key, j, gtsam.Pose2(*match.pose),
+                             self._match_cov(source, target, match), key)
+
+    def _match_cov(self, source: np.ndarray, target: np.ndarray,
+                   match: registration.Match) -> np.ndarray:
+        """Bruce's ICP noise as the floor, plus the match's own (inflated) covariance, which is
+        large along the directions a scan pair leaves unconstrained."""
+        cfg = self.cfg
+        cov = registration.match_covariance(source, target, match, cfg.icp_max_distance_m)
+        return cov * cfg.loop_covariance_inflation + np.diag(np.square(cfg.icp_sigmas))
+
+    def _pcm(self, key: int) -> bool:
+        """Accept the pending candidates that belong to the largest consistent set."""
+        cfg = self.cfg
+        expired = [c for c in self.candidates if key - c.born > cfg.pcm_window]
+        self.rejected += len(expired)
+        self.candidates = [c for c in self.candidates if key - c.born <= cfg.pcm_window]
+        if not self.candidates:
+            return False
+        pool = self.candidates + self.accepted[-cfg.pcm_window:]
+        n = len(pool)
+        adjacent = np.zeros((n, n), dtype=bool)
+        for a in range(n):
+            for b in range(a + 1, n):
+                ok = consistent(pool[a], pool[b], self.backend.pose, self._odo_cov, cfg.pcm_chi2)
+                adjacent[a, b] = adjacent[b, a] = ok
+        clique = max_clique(n, adjacent)
+        new = [pool[i] for i in clique if i < len(self.candidates)]
+        # loops of one new keyframe to neighbouring old ones are one piece of evidence, not many
+        if len({pool[i].i for i in clique}) < cfg.pcm_min_clique or not new:
+            return False
+        for cand in new:
+            self.backend.add(Factor(kind="loop", keys=(cand.j, cand.i),
+                                    measurement=_pose(cand.z), covariance=_cov9(cand.covariance),
+                                    robust=cfg.robust_kernel))
+            self.accepted.append(cand)
+        self.candidates = [c for c in self.candidates if c not in new]
+        return True
+
+    # -- outputs
+
+    def _publish(self, kf: Keyframe, closed: bool, out: list[Envelope]) -> None:
+        poses = {k.key: _pose(self.backend.pose(k.key)) for k in self.keyframes}
+        self.occupancy.add(kf.key, poses[kf.key], kf.free, kf.hits)
+        if closed:  # keyframes moved: the map moves with them
+            self.occupancy.rebuild(poses)
+        self.marginals = {k: self.backend.marginal(k) for k in poses}
+        keys = tuple(poses)
+        graph = PoseGraph(
+            keys=keys, stamps_ns=tuple(k.stamp_ns for k in self.keyframes),
+            poses=tuple(poses[k] for k in keys),
+            covariances=tuple(_cov9(self.marginals[k]) for k in keys),
+            factors=tuple(self.backend.factors), loops_rejected=self.rejected)
+        stamp = kf.stamp_ns
+        out.append(Envelope.wrap(topics.SLAM_GRAPH, stamp, graph))
+        out.append(Envelope.wrap(topics.SLAM_SCAN, stamp, KeyframeScan(
+            stamp, kf.key, poses[kf.key], kf.points.astype(np.float32))))
+        out.append(Envelope.wrap(topics.SLAM_OCCUPANCY, stamp, self.occupancy.message(stamp)))
+
+    def _pose_estimate(self) -> PoseEstimate | None:
+        if not self.keyframes:
+            return None
+        last = self.keyframes[-1]
+        kf_pose = self.backend.pose(last.key)
+        delta = last.dr.between(gtsam.Pose2(*self.dr.pose))
+        now = kf_pose.compose(delta)
+        # uncertainty: the keyframe's marginal carried forward, plus odometry noise for the
+        # distance dead-reckoned since (the odometry sigmas are per keyframe_distance_m)
+        cov_kf = world_covariance(kf_pose, self.marginals.get(last.key, np.zeros((3, 3))))
+        c, s = math.cos(kf_pose.theta()), math.sin(kf_pose.theta())
+        dx, dy = delta.x(), delta.y()
+        J = np.array([[1.0, 0.0, -(s * dx + c * dy)], [0.0, 1.0, c * dx - s * dy], [0, 0, 1.0]])
+        frac = min(1.0, math.hypot(dx, dy) / self.cfg.keyframe_distance_m)
+        odo = world_covariance(kf_pose, self._odo_cov * frac)
+        cov = J @ cov_kf @ J.T + odo
+        return PoseEstimate(x_m=now.x(), y_m=now.y(), yaw_rad=now.theta(), covariance=_cov9(cov))
+
+    def step(self, t_ns: int, inbox: Sequence[Envelope]) -> list[Envelope]:
+        out: list[Envelope] = []
+        for env in inbox:
+            if env.topic == topics.DVL:
+                m = env.decode()
+                self.dr.on_dvl(env.stamp_ns, m.u_mps, m.v_mps)
+            elif env.topic == topics.IMU:
+                m = env.decode()
+                self.dr.on_imu(m.yaw_rad, m.yaw_rate_radps)
+            elif env.topic == topics.SONAR:
+                self._on_sonar(env, out)
+        estimate = self._pose_estimate()
+        if estimate is not None:
+            out.append(Envelope.wrap(topics.SLAM_POSE, t_ns, estimate))
+        return out

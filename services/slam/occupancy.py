@@ -1,0 +1,74 @@
+"""A globally deformable occupancy map (Ho et al., "Virtual occupancy grid map for submap-based
+pose graph SLAM and planning in 3D environments", IROS 2018, as the paper uses it).
+
+Every keyframe keeps its own submap: the cells its sonar saw free and occupied, in the keyframe's
+frame. The global log-odds grid is the sum of the submaps placed at their keyframes' current
+poses, so when loop closures move keyframes the map moves with them (`rebuild`).
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from vmnav.shared.messages import OccupancyGrid
+
+
+class DeformableOccupancy:
+    def __init__(self, bounds_m: tuple[float, float, float, float], resolution_m: float,
+                 hit: float, miss: float, clamp: float) -> None:
+        x0, y0, x1, y1 = bounds_m
+        self.origin = np.array([x0, y0])
+        self.res = resolution_m
+        self.shape = (int(math.ceil((y1 - y0) / resolution_m)),
+                      int(math.ceil((x1 - x0) / resolution_m)))
+        self.hit, self.miss, self.clamp = hit, miss, clamp
+        self.log_odds = np.zeros(self.shape, np.float32)
+        self.seen = np.zeros(self.shape, bool)
+        self.submaps: dict[int, tuple[np.ndarray, np.ndarray]] = {}
+
+    def _cells(self, pose: tuple[float, float, float], local: np.ndarray) -> np.ndarray:
+        c, s = math.cos(pose[2]), math.sin(pose[2])
+        world = local @ np.array([[c, s], [-s, c]]) + np.array(pose[:2])
+        ij = np.floor((world - self.origin) / self.res).astype(np.int64)[:, ::-1]  # (row, col)
+        ok = (ij[:, 0] >= 0) & (ij[:, 0] < self.shape[0]) & (ij[:, 1] >= 0) & (
+            ij[:, 1] < self.shape[1])
+        flat = ij[ok, 0] * self.shape[1] + ij[ok, 1]
+        return np.unique(flat)  # a scan votes once per cell
+
+    def _place(self, pose: tuple[float, float, float], free: np.ndarray, hits: np.ndarray) -> None:
+        grid, seen = self.log_odds.reshape(-1), self.seen.reshape(-1)
+        free_cells = self._cells(pose, free)
+        hit_cells = self._cells(pose, hits)
+        free_cells = np.setdiff1d(free_cells, hit_cells, assume_unique=True)
+        grid[free_cells] -= self.miss
+        grid[hit_cells] += self.hit
+        seen[free_cells] = True
+        seen[hit_cells] = True
+
+    def add(self, key: int, pose: tuple[float, float, float], free: np.ndarray,
+            hits: np.ndarray) -> None:
+        """Keep keyframe `key`'s submap and place it at `pose`."""
+        self.submaps[key] = (free.astype(np.float32), hits.astype(np.float32))
+        self._place(pose, *self.submaps[key])
+
+    def rebuild(self, poses: dict[int, tuple[float, float, float]]) -> None:
+        """Place every submap again at its keyframe's current pose."""
+        self.log_odds[:] = 0.0
+        self.seen[:] = False
+        for key in sorted(self.submaps):
+            self._place(poses[key], *self.submaps[key])
+
+    def message(self, stamp_ns: int) -> OccupancyGrid:
+        """The observed part of the grid, as occupancy percent (-1: never observed)."""
+        rows = np.nonzero(self.seen.any(axis=1))[0]
+        cols = np.nonzero(self.seen.any(axis=0))[0]
+        if len(rows) == 0:
+            return OccupancyGrid(stamp_ns, tuple(self.origin), self.res, np.zeros((0, 0), np.int8))
+        r0, r1, c0, c1 = rows[0], rows[-1] + 1, cols[0], cols[-1] + 1
+        lo = np.clip(self.log_odds[r0:r1, c0:c1], -self.clamp, self.clamp)
+        percent = np.rint(100.0 / (1.0 + np.exp(-lo))).astype(np.int8)
+        percent[~self.seen[r0:r1, c0:c1]] = -1
+        origin = (float(self.origin[0] + c0 * self.res), float(self.origin[1] + r0 * self.res))
+        return OccupancyGrid(stamp_ns, origin, self.res, percent)

@@ -1,0 +1,137 @@
+"""Scan registration of 2-D sonar point sets.
+
+* `icp`: point-to-line ICP in SE(2) from an initial guess.
+* `sampled_search`: global initialisation by consensus-set maximisation over a grid of poses
+  around the guess: the pose whose transformed source has the most points within `inlier_m` of
+  the target wins (a distance transform of the rasterised target makes each count a lookup).
+* `match_covariance`: the covariance of an aligned match from the point-to-line Hessian,
+  Sigma = s^2 (sum J_i^T J_i)^-1 with J_i = n_i^T [I, R'(th) p_i] and s^2 the mean residual.
+
+Poses are (x, y, theta) of the source frame in the target frame: p_t = R(theta) p_s + (x, y).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+from scipy.ndimage import distance_transform_edt
+from scipy.spatial import cKDTree
+
+
+@dataclass(frozen=True)
+class Match:
+    pose: tuple[float, float, float]
+    fitness: float  # fraction of source points with a target point within the distance
+    rmse_m: float
+    inliers: int
+
+
+def transform(points: np.ndarray, pose: tuple[float, float, float]) -> np.ndarray:
+    c, s = math.cos(pose[2]), math.sin(pose[2])
+    return points @ np.array([[c, s], [-s, c]]) + np.array(pose[:2])
+
+
+def score(source: np.ndarray, target: np.ndarray, pose: tuple[float, float, float],
+          max_distance_m: float) -> Match:
+    if len(source) == 0 or len(target) == 0:
+        return Match(pose, 0.0, math.inf, 0)
+    d, _ = cKDTree(target).query(transform(source, pose), distance_upper_bound=max_distance_m)
+    ok = np.isfinite(d)
+    rmse = float(np.sqrt(np.mean(d[ok] ** 2))) if ok.any() else math.inf
+    return Match(pose, float(ok.mean()), rmse, int(ok.sum()))
+
+
+def line_normals(points: np.ndarray, k: int = 6) -> np.ndarray:
+    """Unit normal of each point's neighbourhood (the direction of least spread, by PCA)."""
+    if len(points) < 3:
+        return np.tile([1.0, 0.0], (len(points), 1))
+    _, idx = cKDTree(points).query(points, k=min(k, len(points)))
+    nbrs = points[idx] - points[idx].mean(axis=1, keepdims=True)
+    cov = np.einsum("nki,nkj->nij", nbrs, nbrs)
+    _, vecs = np.linalg.eigh(cov)
+    return vecs[:, :, 0]  # eigenvector of the smallest eigenvalue
+
+
+def icp(source: np.ndarray, target: np.ndarray, guess: tuple[float, float, float],
+        max_distance_m: float, iterations: int = 30, huber_m: float = 0.3) -> Match:
+    """Point-to-line ICP in SE(2) (Censi, "An ICP variant using a point-to-line metric", ICRA
+    2008), Gauss-Newton with Huber weights. Point-to-line lets a scan slide along a wall, where
+    point-to-point ICP is pulled toward zero motion by the ends of the wall that the sonar's
+    aperture cuts; the sliding shows in `match_covariance` instead of biasing the pose."""
+    if len(source) < 3 or len(target) < 3:
+        return Match(guess, 0.0, math.inf, 0)
+    tree = cKDTree(target)
+    normals = line_normals(target)
+    pose = np.array(guess, dtype=float)
+    for _ in range(iterations):
+        c, s = math.cos(pose[2]), math.sin(pose[2])
+        moved = transform(source, tuple(pose))
+        d, j = tree.query(moved, distance_upper_bound=max_distance_m)
+        ok = np.isfinite(d)
+        if ok.sum() < 3:
+            break
+        n = normals[j[ok]]
+        r = np.einsum("ni,ni->n", n, moved[ok] - target[j[ok]])
+        p = source[ok]
+        dr = np.column_stack([-s * p[:, 0] - c * p[:, 1], c * p[:, 0] - s * p[:, 1]])
+        J = np.column_stack([n, np.einsum("ni,ni->n", n, dr)])
+        w = np.where(np.abs(r) <= huber_m, 1.0, huber_m / np.maximum(np.abs(r), 1e-12))
+        H = J.T @ (J * w[:, None]) + 1e-6 * np.eye(3)
+        step = -np.linalg.solve(H, J.T @ (w * r))
+        pose += step
+        if np.hypot(step[0], step[1]) < 1e-4 and abs(step[2]) < 1e-5:
+            break
+    pose[2] = math.atan2(math.sin(pose[2]), math.cos(pose[2]))
+    return score(source, target, tuple(float(v) for v in pose), max_distance_m)
+
+
+def sampled_search(source: np.ndarray, target: np.ndarray, guess: tuple[float, float, float],
+                   half_m: float, step_m: float, half_rad: float, step_rad: float,
+                   inlier_m: float) -> tuple[tuple[float, float, float], int]:
+    """The pose on the grid around `guess` that puts the most source points near the target."""
+    cell = inlier_m / 2
+    lo = target.min(axis=0) - half_m - 35.0
+    hi = target.max(axis=0) + half_m + 35.0
+    shape = np.ceil((hi - lo) / cell).astype(int) + 1
+    occupied = np.ones(shape, dtype=bool)
+    idx = np.floor((target - lo) / cell).astype(int)
+    occupied[idx[:, 0], idx[:, 1]] = False
+    near = distance_transform_edt(occupied) * cell <= inlier_m
+    offsets = np.arange(-half_m, half_m + 1e-9, step_m)
+    best, best_count = guess, -1
+    for dth in np.arange(-half_rad, half_rad + 1e-9, step_rad):
+        th = guess[2] + dth
+        base = transform(source, (guess[0], guess[1], th))
+        cy = np.floor((base[None, :, 1] + offsets[:, None] - lo[1]) / cell).astype(int)
+        for dx in offsets:  # all dy at once: a (n_dy, n_points) lookup
+            cx = np.broadcast_to(np.floor((base[:, 0] + dx - lo[0]) / cell).astype(int), cy.shape)
+            inside = (cx >= 0) & (cx < shape[0]) & (cy >= 0) & (cy < shape[1])
+            hits = np.zeros(cy.shape, dtype=bool)
+            hits[inside] = near[cx[inside], cy[inside]]
+            counts = hits.sum(axis=1)
+            k = int(np.argmax(counts))
+            if counts[k] > best_count:
+                best, best_count = (guess[0] + dx, guess[1] + offsets[k], th), int(counts[k])
+    return best, best_count
+
+
+def match_covariance(source: np.ndarray, target: np.ndarray, match: Match,
+                     max_distance_m: float, floor_m: float = 0.05) -> np.ndarray:
+    """3x3 covariance of (x, y, theta) of an aligned match: s^2 (J^T J)^-1 of its point-to-line
+    residuals at the solution, s^2 their mean square (at least floor_m^2). Along a lone wall the
+    along-wall variance is large, as it should be."""
+    tree = cKDTree(target)
+    d, j = tree.query(transform(source, match.pose), distance_upper_bound=max_distance_m)
+    ok = np.isfinite(d)
+    if ok.sum() < 3:
+        return np.diag([1e2, 1e2, 1.0])
+    normals = line_normals(target)[j[ok]]
+    p = source[ok]
+    c, s = math.cos(match.pose[2]), math.sin(match.pose[2])
+    dr = np.column_stack([-s * p[:, 0] - c * p[:, 1], c * p[:, 0] - s * p[:, 1]])
+    J = np.column_stack([normals, np.einsum("ni,ni->n", normals, dr)])
+    r = np.einsum("ni,ni->n", normals, transform(p, match.pose) - target[j[ok]])
+    sigma2 = max(float(np.mean(r**2)), floor_m**2)
+    return sigma2 * np.linalg.inv(J.T @ J + 1e-9 * np.eye(3))

@@ -1,0 +1,23 @@
+"""Builds the SLAM service of a run: dead reckoning from the launch point, the occupancy grid
+over the operating area of the mission's world."""
+
+from __future__ import annotations
+
+from vmnav.services.slam.core import Slam
+from vmnav.services.slam.ekf import DeadReckoning
+from vmnav.services.slam.occupancy import DeformableOccupancy
+from vmnav.shared.wiring import RunContext
+from vmnav.shared.world import load_world
+
+
+def make(name: str, ctx: RunContext) -> Slam:
+    cfg, sensors = ctx.config.slam, ctx.config.sim
+    world = load_world(ctx.config.mission.world)  # the launch point and the operating area
+    start = (world.start.x_m, world.start.y_m, world.start.yaw_rad)
+    dr = DeadReckoning(start, cfg.prior_sigmas, sensors.dvl.sigma_mps, sensors.imu.sigma_yaw_rad,
+                       sensors.imu.sigma_yaw_rate_radps)
+    m = cfg.occupancy_margin_m
+    x0, y0, x1, y1 = world.bounds_m
+    occupancy = DeformableOccupancy((x0 - m, y0 - m, x1 + m, y1 + m), cfg.occupancy_resolution_m,
+                                    cfg.occupancy_hit, cfg.occupancy_miss, cfg.occupancy_clamp)
+    return Slam(name, cfg, dr, occupancy)

@@ -1,0 +1,75 @@
+"""An exploration of a small fixture world with SLAM in the loop, end to end under both runners."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from vmnav.services.slam.backend import rebuild
+from vmnav.shared import topics
+from vmnav.shared.analysis import slam_report
+from vmnav.shared.config import load_config
+from vmnav.shared.messages import OccupancyGrid, PoseGraph
+from vmnav.shared.recording import inspect, iter_envelopes, payload_digest
+from vmnav.shared.runs import launch
+from vmnav.shared.wiring import RunContext, build, graph
+
+from .conftest import run_cli
+
+POOL = str(Path(__file__).parent / "fixtures" / "pool.toml")
+
+
+def explore(path: Path, runner: str, sim_s: float = 90.0):
+    cfg = load_config(run={"max_sim_time_s": sim_s}, mission={"world": POOL},
+                      control={"pose_source": "slam/pose"})
+    return launch("explore", graph("explore"), cfg, runner, path)
+
+
+@pytest.fixture(scope="module")
+def runs(tmp_path_factory):
+    tmp = tmp_path_factory.mktemp("explore")
+    for runner in ("inproc", "zenoh"):
+        explore(tmp / f"{runner}.mcap", runner)
+    return tmp
+
+
+def test_slam_consumes_sensors_only():
+    cfg = load_config(mission={"world": POOL})
+    slam = build("slam", RunContext("t", cfg, ("slam",), None, {}))
+    assert set(slam.inputs) == {topics.DVL, topics.IMU, topics.SONAR}
+
+
+def test_exploration_is_identical_under_both_runners(runs):
+    assert payload_digest(runs / "inproc.mcap") == payload_digest(runs / "zenoh.mcap")
+
+
+def test_exploration_publishes_pose_graph_scans_and_map(runs):
+    path = runs / "zenoh.mcap"
+    counts = {c.topic: c.count for c in inspect(path).channels}
+    assert counts["slam/pose"] >= 890  # every tick once the first keyframe exists
+    assert counts["slam/graph"] == counts["slam/scan"] == counts["slam/occupancy"] > 15
+    last = {}
+    for env in iter_envelopes(path):
+        last[env.topic] = env
+    graph_msg: PoseGraph = last["slam/graph"].decode()
+    assert len(graph_msg.keys) == counts["slam/graph"]
+    g, values = rebuild(graph_msg)
+    assert g.size() == len(graph_msg.factors) and values.size() == len(graph_msg.keys)
+    grid: OccupancyGrid = last["slam/occupancy"].decode()
+    assert (grid.occupancy >= 50).sum() > 20 and (grid.occupancy == -1).any()
+    report = slam_report(path)
+    assert report.keyframes == len(graph_msg.keys)
+    assert report.slam_rmse_m < 5.0 and np.isfinite(report.mean_nees)
+
+
+def test_explore_command_reports_slam_against_truth(tmp_path):
+    proc = run_cli("explore", POOL, "--runner", "inproc", "--max-sim-time", "40", "--out",
+                   str(tmp_path / "e.mcap"), "--json", timeout=300, check=True)
+    summary = json.loads(proc.stdout.strip().splitlines()[-1])
+    for key in ("keyframes", "loops_accepted", "loops_rejected", "slam_rmse_m",
+                "dead_reckoning_rmse_m", "mean_nees", "worst_loop_error_m"):
+        assert key in summary
+    assert summary["keyframes"] > 5

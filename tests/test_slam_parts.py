@@ -1,0 +1,137 @@
+"""The parts of sonar SLAM, each against what it must compute."""
+
+from __future__ import annotations
+
+import math
+
+import gtsam
+import numpy as np
+import pytest
+
+from vmnav.services.sim.geometry import WorldGeometry
+from vmnav.services.slam import registration
+from vmnav.services.slam.backend import Backend, X, rebuild
+from vmnav.services.slam.cfar import soca_cfar
+from vmnav.services.slam.pcm import LoopCandidate, consistent, max_clique
+from vmnav.shared.messages import Factor, PoseGraph
+from vmnav.shared.world import load_world
+
+
+def test_cfar_finds_planted_targets():
+    rng = np.random.default_rng(1)
+    image = rng.exponential(10.0, (150, 128))
+    targets = [(30, 10), (75, 64), (120, 100), (140, 5)]
+    for r, c in targets:
+        image[r, c] = 200.0
+    hits = soca_cfar(image, 12, 3, 1e-3, 60)
+    for r, c in targets:
+        assert hits[r, c]
+    assert hits.sum() - len(targets) <= 2e-3 * image.size  # false alarms stay rare
+
+
+@pytest.mark.parametrize("pfa", [1e-2, 1e-3])
+def test_cfar_false_alarms_are_near_the_configured_rate(pfa):
+    # exponential intensities (square-law noise), the model the CA factor assumes; SOCA's
+    # smallest-of estimate raises the rate by a known factor (about 1.8 for 12 cells a side)
+    noise = np.random.default_rng(2).exponential(20.0, (4000, 128))
+    measured = soca_cfar(noise, 12, 3, pfa, 0)[20:-20].mean()
+    assert 0.5 * pfa <= measured <= 2.5 * pfa
+
+
+def _scan(geometry, pose, bearings):
+    t, _ = geometry.cast(np.array(pose[:2]), pose[2] + bearings)
+    ok = t <= 30.0
+    return np.column_stack([t[ok] * np.cos(bearings[ok]), t[ok] * np.sin(bearings[ok])])
+
+
+def test_registration_recovers_a_known_transform_of_a_simulated_scan_pair():
+    geometry = WorldGeometry(load_world("marina"))
+    bearings = np.radians(np.linspace(-65, 65, 512))
+    a, b = (30.0, 71.0, 0.0), (33.0, 71.5, 0.05)
+    source, target = _scan(geometry, b, bearings), _scan(geometry, a, bearings)
+    true = gtsam.Pose2(*a).between(gtsam.Pose2(*b))
+    truth = np.array([true.x(), true.y(), true.theta()])
+    off = (truth[0] - 1.5, truth[1] + 1.0, truth[2] - math.radians(5))
+    start, count = registration.sampled_search(source, target, off, 3.0, 0.25,
+                                               math.radians(8), math.radians(1), 0.5)
+    match = registration.icp(source, target, start, 1.5)
+    assert np.hypot(*(np.array(match.pose[:2]) - truth[:2])) < 0.05
+    assert abs(match.pose[2] - truth[2]) < math.radians(0.5)
+    assert match.fitness > 0.9
+    cov = registration.match_covariance(source, target, match, 1.5)
+    assert np.all(np.linalg.eigvalsh(cov) > 0)
+
+
+def _line_estimate(n: int, drift: float = 0.0):
+    poses = {k: gtsam.Pose2(3.0 * k, drift * k, 0.0) for k in range(n)}
+    return poses.__getitem__
+
+
+def test_pcm_keeps_true_loops_and_rejects_injected_false_ones():
+    est = _line_estimate(60)
+    cov = np.diag([0.05, 0.05, 0.001])
+    odo = np.diag([0.01, 0.01, 1e-4])
+
+    def loop(i, j, error=(0.0, 0.0, 0.0)):
+        true = est(j).between(est(i))
+        z = true.compose(gtsam.Pose2(*error))
+        return LoopCandidate(i, j, z, cov, i)
+
+    true_loops = [loop(40, 5), loop(41, 6), loop(43, 8), loop(45, 10)]
+    false_loops = [loop(44, 20, (5.0, -2.0, 0.3)), loop(50, 2, (-4.0, 3.0, -0.2))]
+    pool = true_loops + false_loops
+    n = len(pool)
+    adjacent = np.zeros((n, n), bool)
+    for a in range(n):
+        for b in range(a + 1, n):
+            adjacent[a, b] = adjacent[b, a] = consistent(pool[a], pool[b], est, odo, 11.34)
+    assert max_clique(n, adjacent) == [0, 1, 2, 3]
+
+
+def _small_graph():
+    backend = Backend()
+    cov = (0.01, 0, 0, 0, 0.01, 0, 0, 0, 1e-4)
+    odo = (0.04, 0, 0, 0, 0.04, 0, 0, 0, 4e-4)
+    backend.add_keyframe(0, gtsam.Pose2(0, 0, 0))
+    backend.add(Factor(kind="prior", keys=(0,), measurement=(0, 0, 0), covariance=cov))
+    for k in range(1, 12):
+        theta = k * 0.5
+        backend.add_keyframe(k, gtsam.Pose2(5 * math.cos(theta), 5 * math.sin(theta), theta))
+        backend.add(Factor(kind="odometry", keys=(k - 1, k),
+                           measurement=(5 * math.sin(0.25) * 2, 0.0, 0.5), covariance=odo))
+        backend.update()
+    backend.add(Factor(kind="loop", keys=(0, 11), measurement=(0.3, -1.0, 5.5 - 2 * math.pi),
+                       covariance=cov, robust="cauchy:1.0"))
+    backend.update(extra_iterations=2)
+    return backend
+
+
+def test_isam2_marginals_equal_gtsam_marginals_on_the_same_graph():
+    backend = _small_graph()
+    graph = backend.isam.getFactorsUnsafe()
+    # iSAM2's marginals are those of its linearisation point, which trails the estimate by
+    # less than the relinearisation threshold
+    marginals = gtsam.Marginals(graph, backend.isam.getLinearizationPoint())
+    for k in backend.keys:
+        np.testing.assert_allclose(backend.marginal(k), marginals.marginalCovariance(X(k)),
+                                   rtol=1e-6, atol=1e-12)
+
+
+def test_a_graph_message_rebuilds_the_identical_gtsam_graph():
+    backend = _small_graph()
+    msg = PoseGraph(
+        keys=tuple(backend.keys), stamps_ns=tuple(range(len(backend.keys))),
+        poses=tuple((backend.pose(k).x(), backend.pose(k).y(), backend.pose(k).theta())
+                    for k in backend.keys),
+        covariances=tuple(tuple(np.reshape(backend.marginal(k), 9)) for k in backend.keys),
+        factors=tuple(backend.factors))
+    decoded = PoseGraph.decode(msg.encode())  # through the wire format
+    graph, values = rebuild(decoded)
+    original = backend.isam.getFactorsUnsafe()
+    assert graph.size() == original.size() == len(backend.factors)
+    assert graph.error(values) == pytest.approx(original.error(backend.estimate), rel=1e-9)
+    for i in range(graph.size()):
+        assert graph.at(i).equals(original.at(i), 1e-9)
+    optimised = gtsam.LevenbergMarquardtOptimizer(graph, values).optimize()
+    for k in backend.keys:
+        assert optimised.atPose2(X(k)).equals(backend.pose(k), 1e-3)
