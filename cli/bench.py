@@ -164,3 +164,73 @@ def bench_sim(world: str, sim_seconds: float, repeats: int, console: Console) ->
     table.add_row("sonar images/s", f"{results['sonar_images_per_s']:.0f}")
     Console().print(table)
     return results
+
+
+def synthetic_prior(keyframes: int, width_m: float, height_m: float):  # type: ignore[no-untyped-def]
+    """A lawnmower graph of `keyframes` keyframes with growing covariances over an open map
+    with a few walls: the mapper's worst case of that size (every keyframe sees open water)."""
+    import numpy as np
+
+    from vmnav.shared.messages import OccupancyGrid, PoseGraph
+
+    lanes = 8
+    per_lane = keyframes // lanes
+    poses, covs = [], []
+    for lane in range(lanes):
+        y = height_m * (lane + 0.5) / lanes
+        xs = np.linspace(10, width_m - 10, per_lane)
+        heading = 0.0 if lane % 2 == 0 else np.pi
+        for x in xs if lane % 2 == 0 else xs[::-1]:
+            k = len(poses)
+            poses.append((float(x), float(y), heading))
+            covs.append(tuple(np.reshape(np.diag([0.05, 0.05, 1e-4]) * (1 + k / 50), 9)))
+    grid = np.zeros((int(height_m / 0.2), int(width_m / 0.2)), np.int8)
+    grid[:, ::250] = 100  # a wall every 50 m
+    graph = PoseGraph(keys=tuple(range(len(poses))), stamps_ns=tuple(range(len(poses))),
+                      poses=tuple(poses), covariances=tuple(covs), factors=())
+    return graph, OccupancyGrid(0, (0.0, 0.0), 0.2, grid)
+
+
+def bench_mapper(worlds: list[str], repeats: int, console: Console) -> dict[str, Any]:
+    """Virtual-map build time (median of `repeats`) for the worlds' exploration priors and for a
+    synthetic 1000-keyframe prior over 300 x 200 m, on one core."""
+    from threadpoolctl import threadpool_limits
+
+    from vmnav.services.mapper.builder import build
+    from vmnav.services.mapper.service import params_of
+    from vmnav.shared import topics
+    from vmnav.shared.recording import iter_envelopes
+
+    cfg = load_config()
+    params = params_of(cfg)
+    priors = {}
+    for world in worlds:
+        path = Path("recordings") / f"explore-{world}-0.mcap"
+        if not path.exists():
+            console.print(f"no prior for {world}: exploring it first ({path})")
+            explore_cfg = load_config(mission={"world": world, "route": "explore"},
+                                      control={"pose_source": "slam/pose"},
+                                      run={"max_sim_time_s": 3600.0})
+            launch("explore", graph("explore"), explore_cfg, "inproc", path)
+        last = {}
+        for env in iter_envelopes(path):
+            if env.topic in (topics.SLAM_GRAPH, topics.SLAM_OCCUPANCY):
+                last[env.topic] = env
+        priors[world] = (last[topics.SLAM_GRAPH].decode(), last[topics.SLAM_OCCUPANCY].decode())
+    priors["synthetic-1000"] = synthetic_prior(1000, 300.0, 200.0)
+    results: dict[str, Any] = {"repeats": repeats}
+    table = Table("prior", "keyframes", "cells", "median build s",
+                  title=f"vmnav bench mapper ({repeats} repeats, one core)")
+    with threadpool_limits(1):
+        for name, (g, occ) in priors.items():
+            times = []
+            for _ in range(repeats):
+                t0 = time.perf_counter()
+                vm = build(g, occ, params, 0)
+                times.append(time.perf_counter() - t0)
+            med = statistics.median(times)
+            results[name] = {"keyframes": len(g.keys), "cells": int(vm.cov_xx.size),
+                             "build_s": med}
+            table.add_row(name, str(len(g.keys)), str(vm.cov_xx.size), f"{med:.3f}")
+    Console().print(table)
+    return results

@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import json
 import sys
+import time
 from pathlib import Path
 from typing import Annotated
 
@@ -295,6 +296,62 @@ def explore(
 
 
 @app.command(rich_help_panel="Recordings")
+def vmap(
+    file: Annotated[Path, typer.Argument(help="a recording with slam/graph and slam/occupancy "
+                                         "(an exploration, say)")],
+    out_file: Annotated[Path | None, typer.Option("--out", help="recording to write with "
+                                                  "map/virtual [default: FILE.vmap.mcap]")] = None,
+    png: Annotated[Path | None, typer.Option(help="PNG to draw [default: beside --out]")] = None,
+) -> None:
+    """Build the virtual map from the last slam/graph and slam/occupancy of a recording, write
+    it as a recording with map/virtual, and draw it."""
+    import numpy as np
+
+    from vmnav.cli.plots import plot_virtual_map
+    from vmnav.services.mapper.builder import build
+    from vmnav.services.mapper.service import params_of
+    from vmnav.shared import topics
+    from vmnav.shared.analysis import recorded_config
+    from vmnav.shared.bus import Envelope
+    from vmnav.shared.config import load_config
+    from vmnav.shared.errors import RecordingError
+    from vmnav.shared.recording import RecordingWriter, iter_envelopes, read_metadata
+    from vmnav.shared.world import WorldError, load_world
+
+    last: dict[str, Envelope] = {}
+    for env in iter_envelopes(file):
+        if env.topic in (topics.SLAM_GRAPH, topics.SLAM_OCCUPANCY):
+            last[env.topic] = env
+    missing = [t for t in (topics.SLAM_GRAPH, topics.SLAM_OCCUPANCY) if t not in last]
+    if missing:
+        raise RecordingError(f"{file} has no {' or '.join(missing)}: record an exploration "
+                             "first (vmnav explore ENV)")
+    cfg = recorded_config(file) or load_config()
+    graph, occupancy = last[topics.SLAM_GRAPH].decode(), last[topics.SLAM_OCCUPANCY].decode()
+    stamp = max(e.stamp_ns for e in last.values())
+    with console.status("building the virtual map"):
+        t0 = time.perf_counter()
+        vm = build(graph, occupancy, params_of(cfg), stamp)
+        wall = time.perf_counter() - t0
+    out_file = out_file or file.with_suffix(".vmap.mcap")
+    meta = read_metadata(file)
+    meta["vmnav.vmap"] = {"source": str(file), "keyframes": str(len(graph.keys))}
+    writer = RecordingWriter(out_file, meta)
+    writer.write(Envelope(topics.VIRTUAL_MAP, stamp, vm.encode(), "mapper", 0))
+    writer.close()
+    try:
+        world = load_world(cfg.mission.world)
+    except WorldError:
+        world = None
+    png = png or out_file.with_suffix(".png")
+    plot_virtual_map(vm, world, np.array(graph.poses)[:, :2], png)
+    observed = int((vm.logdet < np.log(cfg.mapper.prior_sigma_m**4) - 1e-9).sum())
+    console.print(f"virtual map {vm.cov_xx.shape[1]} x {vm.cov_xx.shape[0]} cells of "
+                  f"{vm.resolution_m:g} m from {len(graph.keys)} keyframes in {wall:.2f} s; "
+                  f"{observed} cells observed; wrote {out_file} and {png}")
+
+
+@app.command(rich_help_panel="Recordings")
 def plot(
     file: Annotated[Path, typer.Argument(help="an MCAP recording of a drive or a mission")],
     out_png: Annotated[Path | None, typer.Option("--out", help="PNG to write "
@@ -483,6 +540,25 @@ def bench_sim(
     from vmnav.cli.bench import bench_sim as run_bench
 
     results = run_bench(world, sim_seconds, repeats, console)
+    if json_out:
+        print(json.dumps(results))
+
+
+@bench_app.command("mapper")
+def bench_mapper(
+    worlds: Annotated[list[str] | None, typer.Option("--world", help="worlds whose "
+                                                     "exploration priors to build from")] = None,
+    repeats: Annotated[int, typer.Option(min=1, help="repeated builds")] = 5,
+    json_out: Annotated[bool, typer.Option("--json", help="print JSON")] = False,
+) -> None:
+    """Virtual-map build time for the environments' priors (explored first when missing) and a
+    synthetic 1000-keyframe prior over 300 x 200 m."""
+    from vmnav.cli.bench import bench_mapper as run_bench
+
+    for w in worlds or []:
+        _check_world(w)
+    results = run_bench(worlds if worlds is not None else ["marina", "fish-farm",
+                                                           "bridge-tunnel"], repeats, console)
     if json_out:
         print(json.dumps(results))
 

@@ -57,3 +57,29 @@ def plot_run(run: RunData, world: World, out: Path, sonar_every: int = 5) -> Pat
     fig.savefig(out, dpi=110)
     plt.close(fig)
     return out
+
+
+def plot_virtual_map(vmap, world: World | None, trajectory: np.ndarray, out: Path) -> Path:  # type: ignore[no-untyped-def]
+    """The virtual map coloured by log det Sigma_v, with structures and the keyframe trajectory:
+    the cost map a mission will plan on."""
+    rows, cols = vmap.cov_xx.shape
+    x0, y0 = vmap.origin_xy
+    extent = (x0, x0 + cols * vmap.resolution_m, y0, y0 + rows * vmap.resolution_m)
+    size = (extent[1] - extent[0], extent[3] - extent[2])
+    fig, ax = plt.subplots(figsize=(11, 11 * size[1] / max(size[0], 1) + 1))
+    image = ax.imshow(vmap.logdet, origin="lower", extent=extent, cmap="viridis",
+                      interpolation="nearest", zorder=1)
+    fig.colorbar(image, ax=ax, shrink=0.7, label="log det Sigma_v (m^4)")
+    if world is not None:
+        draw_world(ax, world)
+    ax.set_xlim(extent[0], extent[1])
+    ax.set_ylim(extent[2], extent[3])
+    if len(trajectory):
+        ax.plot(trajectory[:, 0], trajectory[:, 1], color="white", lw=1.0, zorder=5,
+                label="keyframes (SLAM)")
+        ax.legend(loc="upper left", fontsize=8)
+    ax.set_title("virtual map: log det of each cell's covariance (dark: well localised)")
+    fig.tight_layout()
+    fig.savefig(out, dpi=110)
+    plt.close(fig)
+    return out

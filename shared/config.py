@@ -199,12 +199,16 @@ class SlamConfig(_Section):
     keyframe_angle_deg: float = Field(30.0, gt=0, description="... or 30 deg")
     prior_sigmas: Sigmas3 = Field((0.1, 0.1, 0.01), description="start pose: m, m, rad")
     odometry_sigmas: Sigmas3 = Field((0.2, 0.2, 0.02), description="Bruce: m, m, rad")
-    icp_sigmas: Sigmas3 = Field((0.1, 0.1, 0.01), description="Bruce: m, m, rad")
+    icp_sigmas: Sigmas3 = Field(
+        (0.3, 0.3, 0.02), description="m, m, rad. Bruce publishes (0.1, 0.1, 0.01); on vmnav's "
+        "simulated sonar, sequential ICP errs by 0.15-0.35 m (median) per keyframe, and a "
+        "tighter noise lets that error override the much better DVL odometry")
     sequential_keyframes: int = Field(3, ge=1, description="match against the previous few")
     icp_max_distance_m: float = Field(1.5, gt=0, description="correspondence distance")
     icp_min_fitness: float = Field(0.5, gt=0, le=1, description="overlap needed to accept")
     icp_min_points: int = Field(20, ge=3)
-    icp_max_correction_m: float = Field(1.0, gt=0, description="reject matches farther off")
+    icp_max_correction_m: float = Field(0.3, gt=0, description="reject matches farther off "
+                                        "the dead-reckoned guess")
     icp_max_correction_deg: float = Field(8.0, gt=0)
     loop_search_radius_m: float = Field(15.0, gt=0)
     loop_min_separation: int = Field(15, ge=1, description="keyframes between loop ends")
@@ -213,7 +217,9 @@ class SlamConfig(_Section):
                                         "similar headings")
     loop_submap_keyframes: int = Field(3, ge=0, description="old keyframes each side in the "
                                        "loop target")
-    loop_search_m: float = Field(4.0, ge=0, description="sampled search half-width, m")
+    loop_search_m: float = Field(4.0, ge=0, description="sampled search half-width at least, m")
+    loop_search_max_m: float = Field(4.0, ge=0, description="... and at most (3 sigma between); "
+                                     "wider windows found more wrong loops on vmnav's worlds")
     loop_search_step_m: float = Field(0.5, gt=0)
     loop_search_deg: float = Field(10.0, ge=0)
     loop_search_step_deg: float = Field(2.5, gt=0)
@@ -232,6 +238,22 @@ class SlamConfig(_Section):
     occupancy_clamp: float = Field(5.0, gt=0)
     occupancy_free_step_m: float = Field(0.6, gt=0, description="free-space sample spacing")
     occupancy_margin_m: float = Field(20.0, ge=0, description="grid extends past the world")
+
+
+class MapperConfig(_Section):
+    """The virtual map (paper Sec. IV-D; Wang & Englot's virtual map)."""
+
+    resolution_m: float = Field(2.0, gt=0, description="paper: the occupancy map downsampled "
+                                "from 0.2 m to 2 m")
+    prior_sigma_m: float = Field(3.0, gt=0, description="Sigma_0 = sigma_0^2 I, 'conservatively "
+                                 "high' (Wang & Englot: 3 m)")
+    occupied_percent: int = Field(65, ge=0, le=100, description="a fine cell at least this "
+                                  "likely occupied makes its coarse cell occupied")
+    free_percent: int = Field(35, ge=0, le=100, description="... at most this likely: free")
+    beam_step_deg: float = Field(1.0, gt=0, description="beams cast through the coarse grid")
+    ray_step_m: float = Field(1.0, gt=0, description="sample spacing along a beam")
+    rebuild_on_graph: bool = Field(False, description="the paper builds once per planning run; "
+                                   "rebuilding on every new graph is the online-update option")
 
 
 class MissionConfig(_Section):
@@ -253,6 +275,7 @@ class VmnavConfig(BaseSettings):
     sim: SimConfig = SimConfig()
     control: ControlConfig = ControlConfig()
     slam: SlamConfig = SlamConfig()
+    mapper: MapperConfig = MapperConfig()
     mission: MissionConfig = MissionConfig()
 
     def with_overrides(self, **sections: dict[str, Any]) -> VmnavConfig:

@@ -363,10 +363,11 @@ def _vec2(size: float) -> Any:
 
 @dataclass(frozen=True, eq=False)
 class VirtualMap(ProtoMessage):
-    """The virtual map: per 2 m cell the 2x2 position covariance and its log determinant.
+    """The virtual map: per coarse cell the 2x2 position covariance and its log determinant, and
+    the cell's class (0 free, 1 occupied, -1 unknown).
 
-    A Foxglove Grid with float64 fields `xx`, `xy`, `yy`, `logdet` (colour it by `logdet`).
-    Rows run along +y from origin_xy, columns along +x.
+    A Foxglove Grid with float64 fields `xx`, `xy`, `yy`, `logdet`, `class` (colour it by
+    `logdet`). Rows run along +y from origin_xy, columns along +x.
     """
 
     PROTO: ClassVar[Any] = Grid
@@ -376,19 +377,26 @@ class VirtualMap(ProtoMessage):
     cov_xx: np.ndarray  # (rows, cols) float64, m^2
     cov_xy: np.ndarray
     cov_yy: np.ndarray
+    classes: np.ndarray | None = None  # (rows, cols) int8
 
-    _FIELDS: ClassVar[tuple[str, ...]] = ("xx", "xy", "yy", "logdet")
+    _FIELDS: ClassVar[tuple[str, ...]] = ("xx", "xy", "yy", "logdet", "class")
 
     @property
     def logdet(self) -> np.ndarray:
         return np.log(self.cov_xx * self.cov_yy - self.cov_xy**2)
 
+    def cell_classes(self) -> np.ndarray:
+        if self.classes is None:
+            return np.full(np.shape(self.cov_xx), -1, np.int8)
+        return self.classes
+
     def to_proto(self) -> Any:
         rows, cols = np.shape(self.cov_xx)
-        cells = np.stack([self.cov_xx, self.cov_xy, self.cov_yy, self.logdet], axis=-1)
+        cells = np.stack([self.cov_xx, self.cov_xy, self.cov_yy, self.logdet,
+                          self.cell_classes().astype(np.float64)], axis=-1)
         cells = np.ascontiguousarray(cells, dtype="<f8")
         msg = Grid(frame_id="map", column_count=cols, cell_size=_vec2(self.resolution_m),
-                   cell_stride=32, row_stride=32 * cols, data=cells.tobytes())
+                   cell_stride=40, row_stride=40 * cols, data=cells.tobytes())
         _set_stamp(msg, self.stamp_ns)
         _pose_xy_yaw(msg.pose, self.origin_xy[0], self.origin_xy[1], 0.0)
         msg.fields.extend(_packed_fields(self._FIELDS, PackedElementField.FLOAT64, 8))
@@ -397,10 +405,11 @@ class VirtualMap(ProtoMessage):
     @classmethod
     def from_proto(cls, proto: Any) -> Self:
         cols = proto.column_count
-        cells = np.frombuffer(proto.data, dtype="<f8").reshape(-1, cols, 4)
+        cells = np.frombuffer(proto.data, dtype="<f8").reshape(-1, cols, 5)
         origin = (proto.pose.position.x, proto.pose.position.y)
         xx, xy, yy = (cells[..., i].copy() for i in range(3))
-        return cls(_stamp_of(proto), origin, proto.cell_size.x, xx, xy, yy)
+        return cls(_stamp_of(proto), origin, proto.cell_size.x, xx, xy, yy,
+                   cells[..., 4].astype(np.int8))
 
 
 # ---------------------------------------------------------------------------------------------

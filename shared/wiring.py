@@ -40,6 +40,7 @@ SERVICES: dict[str, ServiceSpec] = {
         ServiceSpec("sim", "vmnav.services.sim.service:make", CLOCK_MASTER_PHASE),
         ServiceSpec("control", "vmnav.services.control.service:make"),
         ServiceSpec("slam", "vmnav.services.slam.service:make"),
+        ServiceSpec("mapper", "vmnav.services.mapper.service:make"),
     )
 }
 

@@ -192,10 +192,16 @@ class Slam:
         if len(target) < cfg.loop_min_points:
             return None
         guess = _pose(old.between(self.backend.pose(key)))
+        # search as wide as the two poses' uncertainty says the guess may be off (3 sigma)
+        spread = self.marginals.get(j, np.zeros((3, 3))) + self.marginals.get(
+            key - 1, np.zeros((3, 3)))
+        half_m = float(np.clip(3.0 * math.sqrt(max(spread[0, 0], spread[1, 1])),
+                               cfg.loop_search_m, cfg.loop_search_max_m))
+        half_rad = float(np.clip(3.0 * math.sqrt(spread[2, 2]), math.radians(cfg.loop_search_deg),
+                                 math.radians(3 * cfg.loop_search_deg)))
         start, _ = registration.sampled_search(
-            source, target, guess, cfg.loop_search_m, cfg.loop_search_step_m,
-            math.radians(cfg.loop_search_deg), math.radians(cfg.loop_search_step_deg),
-            cfg.icp_max_distance_m)
+            source, target, guess, half_m, cfg.loop_search_step_m, half_rad,
+            math.radians(cfg.loop_search_step_deg), cfg.icp_max_distance_m)
         match = registration.icp(source, target, start, cfg.icp_max_distance_m)
         if match.fitness < cfg.loop_min_fitness or match.inliers < cfg.loop_min_points:
             return None
