@@ -26,6 +26,7 @@ class ServiceSpec:
     factory: str  # "module:function", called with a RunContext
     phase: int = WORKER_PHASE  # 0: the clock master steps first in each tick; 1: everyone else
     flush: bool = False  # steps once more after the last tick to take what is still in flight
+    sink: bool = False  # publishes nothing: a tick need not wait for it (the flush does)
 
 
 SERVICES: dict[str, ServiceSpec] = {
@@ -36,7 +37,7 @@ SERVICES: dict[str, ServiceSpec] = {
         ServiceSpec("toy-load-1", "vmnav.services.toy.load:make"),
         ServiceSpec("toy-load-2", "vmnav.services.toy.load:make"),
         ServiceSpec("toy-load-3", "vmnav.services.toy.load:make"),
-        ServiceSpec("recorder", "vmnav.services.recorder.service:make", flush=True),
+        ServiceSpec("recorder", "vmnav.services.recorder.service:make", flush=True, sink=True),
         ServiceSpec("sim", "vmnav.services.sim.service:make", CLOCK_MASTER_PHASE),
         ServiceSpec("control", "vmnav.services.control.service:make"),
         ServiceSpec("slam", "vmnav.services.slam.service:make"),

@@ -53,7 +53,7 @@ from vmnav.shared.lockstep import (
     check_outputs,
     drive,
 )
-from vmnav.shared.wiring import RunContext, Schedule, build
+from vmnav.shared.wiring import RunContext, Schedule, build, spec
 
 COORDINATOR = "coordinator"
 POLL_S = 0.2
@@ -164,6 +164,7 @@ class ZenohBackend:
         self._token = session.liveliness().declare_token(topics.control_key(ns, "live/" +
                                                                            COORDINATOR))
         self.watch = Inbox(COORDINATOR, WATCHED)
+        self.sinks = {n for n in ctx.services if spec(n).sink}
         self.counts: Counts = {}
         self.live: set[str] = set()
         self.ready: set[str] = set()
@@ -253,6 +254,10 @@ class ZenohBackend:
                 "expect": _encode_counts(self.counts)}
         self._tick.put(json.dumps(tick).encode())
         pending = {name for names in phases for name in names}
+        if len(phases) > 1:
+            # services that publish nothing (the recorder) never hold up a tick: their inboxes
+            # are fixed by the counts all the same; the final flush waits for them
+            pending -= self.sinks
         stall = self.ctx.config.run.stall_timeout_s
         deadline = time.monotonic() + stall
         while pending:
@@ -312,7 +317,8 @@ def run_zenoh(
     try:
         backend = ZenohBackend(session, ctx, procs, logs)
         if spawn:
-            log_dir = log_dir or Path("recordings/.logs") / ctx.run_id
+            base = ctx.recording.parent if ctx.recording else Path("recordings")
+            log_dir = log_dir or base / ".logs" / ctx.run_id  # beside the run's recording
             log_dir.mkdir(parents=True, exist_ok=True)
             for name in ctx.services:
                 logs[name] = log_dir / f"{name}.log"
