@@ -28,6 +28,7 @@ import sys
 import threading
 import time
 import traceback
+from collections import deque
 from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
@@ -165,6 +166,7 @@ class ZenohBackend:
                                                                            COORDINATOR))
         self.watch = Inbox(COORDINATOR, WATCHED)
         self.sinks = {n for n in ctx.services if spec(n).sink}
+        self.tick_no = 0
         self.counts: Counts = {}
         self.live: set[str] = set()
         self.ready: set[str] = set()
@@ -250,7 +252,8 @@ class ZenohBackend:
         it holds the done messages (and so the counts) of the phases before it, without a round
         trip through the coordinator."""
         self.t_ns = t_ns
-        tick = {"t_ns": t_ns, "phases": [list(p) for p in phases],
+        self.tick_no += 1  # the flush repeats the last tick's time: ticks are told apart by number
+        tick = {"tick": self.tick_no, "t_ns": t_ns, "phases": [list(p) for p in phases],
                 "expect": _encode_counts(self.counts)}
         self._tick.put(json.dumps(tick).encode())
         pending = {name for names in phases for name in names}
@@ -263,7 +266,7 @@ class ZenohBackend:
         while pending:
             kind, item = self._next(deadline, "services " + ", ".join(sorted(pending)))
             done = self._handle(kind, item)
-            if done is None or done["t_ns"] != t_ns or done["name"] not in pending:
+            if done is None or done["tick"] != self.tick_no or done["name"] not in pending:
                 continue
             if done.get("error"):
                 raise RunError(
@@ -466,6 +469,7 @@ class _Worker:
             congestion_control=_BLOCK, express=True,
         )
         self.dones: dict[tuple[str, int], dict[str, Any]] = {}
+        self.ticks: deque[dict[str, Any]] = deque()
         self.live: set[str] = set()
         self._tokens = [session.liveliness().declare_token(
             topics.control_key(ns, f"live/{service.name}"))]
@@ -480,7 +484,7 @@ class _Worker:
             except queue.Empty:
                 continue
 
-    def _handle(self, kind: str, s: Any) -> dict[str, Any] | None:
+    def _handle(self, kind: str, s: Any) -> None:
         if kind == "data":
             topic = str(s.key_expr)[self.prefix_len :]
             att = s.attachment.to_bytes() if s.attachment is not None else b""
@@ -501,28 +505,27 @@ class _Worker:
                 raise RunError("the run's launcher went away")
         elif kind == "stop":
             raise _Stop
-        elif kind == "tick":
-            return _json_payload(s)
+        elif kind == "tick":  # kept in order: a tick may arrive while an earlier one waits
+            self.ticks.append(_json_payload(s))
         elif kind == "done":
             done = _json_payload(s)
-            self.dones[(done["name"], done["t_ns"])] = done
-        return None
+            self.dones[(done["name"], done["tick"])] = done
 
     def loop(self) -> None:
         while True:
-            tick = self._handle(*self._get())
-            if tick is None:
-                continue
-            t_ns, phases = tick["t_ns"], tick["phases"]
+            while not self.ticks:
+                self._handle(*self._get())
+            tick = self.ticks.popleft()
+            t_ns, phases, number = tick["t_ns"], tick["phases"], tick["tick"]
             mine = [i for i, names in enumerate(phases) if self.service.name in names]
             if not mine:
                 continue
             expected = _decode_counts(tick["expect"])
             for earlier in phases[: mine[0]]:  # the phases before ours, this same tick
                 for name in earlier:
-                    while (name, t_ns) not in self.dones:
+                    while (name, number) not in self.dones:
                         self._handle(*self._get())
-                    expected.update(_decode_counts(self.dones.pop((name, t_ns))["counts"]))
+                    expected.update(_decode_counts(self.dones.pop((name, number))["counts"]))
             while self.inbox.missing(expected):
                 self._handle(*self._get())
             t_ns = tick["t_ns"]
@@ -533,6 +536,7 @@ class _Worker:
                 msg = str(exc) if isinstance(exc, VmnavError) else traceback.format_exc(limit=6)
                 print(msg, file=sys.stderr, flush=True)
                 self.done_pub.put(json.dumps({"name": self.service.name, "t_ns": t_ns,
+                                              "tick": number,
                                               "error": msg.strip().splitlines()[-1]}).encode())
                 raise
             by_topic: dict[str, list[Envelope]] = {}
@@ -541,6 +545,6 @@ class _Worker:
             for topic, envs in by_topic.items():
                 payload, attachment = encode_batch(envs)
                 self.pubs[topic].put(payload, attachment=attachment)
-            done = {"name": self.service.name, "t_ns": t_ns,
+            done = {"name": self.service.name, "t_ns": t_ns, "tick": number,
                     "counts": [[self.service.name, t, n] for t, n in self.sequencer.counts.items()]}
             self.done_pub.put(json.dumps(done).encode())

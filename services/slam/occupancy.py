@@ -50,8 +50,16 @@ class DeformableOccupancy:
     def add(self, key: int, pose: tuple[float, float, float], free: np.ndarray,
             hits: np.ndarray) -> None:
         """Keep keyframe `key`'s submap and place it at `pose`."""
-        self.submaps[key] = (free.astype(np.float32), hits.astype(np.float32))
+        self.submaps[key] = (self._thin(free), self._thin(hits))
         self._place(pose, *self.submaps[key])
+
+    def _thin(self, local: np.ndarray) -> np.ndarray:
+        """One point per grid-sized cell of the keyframe's own frame: the scans gathered into a
+        keyframe overlap, and each rebuild places every point again."""
+        if len(local) == 0:
+            return local.astype(np.float32).reshape(0, 2)
+        cells = np.unique(np.floor(local / self.res).astype(np.int64), axis=0)
+        return ((cells + 0.5) * self.res).astype(np.float32)
 
     def rebuild(self, poses: dict[int, tuple[float, float, float]]) -> None:
         """Place every submap again at its keyframe's current pose."""
