@@ -67,16 +67,34 @@ def _check_speed(value: float) -> float:
 # ---------------------------------------------------------------------------------------------
 # Runs
 
+def _check_world(value: str) -> str:
+    from vmnav.shared.world import load_world
+
+    try:
+        load_world(value)
+    except VmnavError as exc:
+        raise typer.BadParameter(str(exc)) from None
+    return value
+
+
+EnvArg = Annotated[str, typer.Argument(callback=_check_world,
+                                       help="world name (vmnav worlds) or a world .toml file")]
+SeedOpt = Annotated[int, typer.Option(min=0, help="master seed")]
+RunnerOpt = Annotated[str, typer.Option(callback=_check_runner, help=RUNNER_HELP)]
+MaxSimOpt = Annotated[float, typer.Option(min=0.1, help="simulated seconds at most")]
+ConfigOpt = Annotated[Path | None, typer.Option(help="TOML or JSON config file")]
+JsonSummaryOpt = Annotated[bool, typer.Option("--json", help="print a JSON summary last")]
+
 
 @app.command(rich_help_panel="Run")
 def demo(
-    runner: Annotated[str, typer.Option(callback=_check_runner, help=RUNNER_HELP)] = "zenoh",
-    seed: Annotated[int, typer.Option(min=0, help="master seed")] = 0,
+    runner: RunnerOpt = "zenoh",
+    seed: SeedOpt = 0,
     record: Annotated[Path | None, typer.Option(help="MCAP file to write "
                                                 "[default: recordings/demo-<seed>.mcap]")] = None,
-    max_sim_time: Annotated[float, typer.Option(min=0.1, help="simulated seconds at most")] = 60.0,
-    config: Annotated[Path | None, typer.Option(help="TOML or JSON config file")] = None,
-    json_out: Annotated[bool, typer.Option("--json", help="print a JSON summary last")] = False,
+    max_sim_time: MaxSimOpt = 60.0,
+    config: ConfigOpt = None,
+    json_out: JsonSummaryOpt = False,
     run_id: Annotated[str | None, typer.Option(help="namespace of the run [default: new]")] = None,
     zenoh_config: Annotated[Path | None, typer.Option(help="Zenoh JSON5 config: join a "
                                                       "router instead of hosting one")] = None,
@@ -140,16 +158,6 @@ def _run_with_progress(graph_name, services, cfg, runner, record,  # type: ignor
         return launch(graph_name, services, cfg, runner, record, on_tick, run_id, spawn)
 
 
-def _check_world(value: str) -> str:
-    from vmnav.shared.world import load_world
-
-    try:
-        load_world(value)
-    except VmnavError as exc:
-        raise typer.BadParameter(str(exc)) from None
-    return value
-
-
 @app.command(rich_help_panel="Worlds")
 def worlds(
     json_out: Annotated[bool, typer.Option("--json", help="print JSON")] = False,
@@ -178,21 +186,19 @@ def worlds(
 
 @app.command(rich_help_panel="Run")
 def drive(
-    env: Annotated[str, typer.Argument(callback=_check_world,
-                                       help="world name (vmnav worlds) or a world .toml file")],
+    env: EnvArg,
     route: Annotated[str, typer.Option(help="explore, goal1, goal2 or goal3 (a straight line)")]
     = "explore",
     pose_source: Annotated[str, typer.Option(help="truth: guidance on sim/truth (no SLAM)")]
     = "truth",
-    runner: Annotated[str, typer.Option(callback=_check_runner, help=RUNNER_HELP)] = "zenoh",
-    seed: Annotated[int, typer.Option(min=0, help="master seed")] = 0,
+    runner: RunnerOpt = "zenoh",
+    seed: SeedOpt = 0,
     record: Annotated[Path | None, typer.Option(help="MCAP file to write "
                                                 "[default: recordings/drive-<env>-<seed>.mcap]")]
     = None,
-    max_sim_time: Annotated[float, typer.Option(min=0.1, help="simulated seconds at most")]
-    = 3600.0,
-    config: Annotated[Path | None, typer.Option(help="TOML or JSON config file")] = None,
-    json_out: Annotated[bool, typer.Option("--json", help="print a JSON summary last")] = False,
+    max_sim_time: MaxSimOpt = 3600.0,
+    config: ConfigOpt = None,
+    json_out: JsonSummaryOpt = False,
     run_id: Annotated[str | None, typer.Option(help="namespace of the run [default: new]")] = None,
     zenoh_config: Annotated[Path | None, typer.Option(help="Zenoh JSON5 config: join a "
                                                       "router instead of hosting one")] = None,
@@ -232,14 +238,15 @@ def drive(
     run = load_run(record)
     world = load_world(env)
     xte = cross_track_errors(run.truth.xy[::10], route_of(world, cfg.mission))
+    dr_distance, dr_error = dead_reckoning_error(run)
     status = result.status
     summary = {
         "env": name, "route": route, "runner": runner, "seed": seed,
         "state": status.state if status else "none", "reason": status.reason if status else "",
         "sim_time_s": result.end_ns / 1e9, "distance_m": run.truth.length_m,
         "cross_track_mean_m": float(np.mean(xte)), "cross_track_max_m": float(np.max(xte)),
-        "dead_reckoning_error_at_100m_m": error_at_distance(*dead_reckoning_error(run), 100.0),
-        "dead_reckoning_error_max_m": float(max(dead_reckoning_error(run)[1], default=0.0)),
+        "dead_reckoning_error_at_100m_m": error_at_distance(dr_distance, dr_error, 100.0),
+        "dead_reckoning_error_max_m": float(max(dr_error, default=0.0)),
         "recording": str(record),
     }
     console.print(
@@ -255,17 +262,15 @@ def drive(
 
 @app.command(rich_help_panel="Run")
 def explore(
-    env: Annotated[str, typer.Argument(callback=_check_world,
-                                       help="world name (vmnav worlds) or a world .toml file")],
-    seed: Annotated[int, typer.Option(min=0, help="master seed")] = 0,
+    env: EnvArg,
+    seed: SeedOpt = 0,
     out_file: Annotated[Path | None, typer.Option("--out", help="MCAP file to write "
                                                   "[default: recordings/explore-<env>-<seed>"
                                                   ".mcap]")] = None,
-    runner: Annotated[str, typer.Option(callback=_check_runner, help=RUNNER_HELP)] = "zenoh",
-    max_sim_time: Annotated[float, typer.Option(min=0.1, help="simulated seconds at most")]
-    = 3600.0,
-    config: Annotated[Path | None, typer.Option(help="TOML or JSON config file")] = None,
-    json_out: Annotated[bool, typer.Option("--json", help="print a JSON summary last")] = False,
+    runner: RunnerOpt = "zenoh",
+    max_sim_time: MaxSimOpt = 3600.0,
+    config: ConfigOpt = None,
+    json_out: JsonSummaryOpt = False,
 ) -> None:
     """The prior exploration: drive ENV's exploration route with sonar SLAM in the loop
     (guidance on slam/pose), record it, and report SLAM against the recorded truth."""
