@@ -203,6 +203,9 @@ class SlamConfig(_Section):
         (0.3, 0.3, 0.02), description="m, m, rad. Bruce publishes (0.1, 0.1, 0.01); on vmnav's "
         "simulated sonar, sequential ICP errs by 0.15-0.35 m (median) per keyframe, and a "
         "tighter noise lets that error override the much better DVL odometry")
+    heading_sigma_rad: float = Field(0.05, ge=0, description="absolute heading factor per "
+                                     "keyframe from the IMU (its bias is slow, so this is "
+                                     "inflated well past the white noise); 0: none")
     sequential_keyframes: int = Field(3, ge=1, description="match against the previous few")
     icp_max_distance_m: float = Field(1.5, gt=0, description="correspondence distance")
     icp_min_fitness: float = Field(0.5, gt=0, le=1, description="overlap needed to accept")
@@ -221,6 +224,8 @@ class SlamConfig(_Section):
     loop_search_max_m: float = Field(4.0, ge=0, description="... and at most (3 sigma between); "
                                      "wider windows found more wrong loops on vmnav's worlds")
     loop_search_step_m: float = Field(0.5, gt=0)
+    loop_inlier_m: float = Field(1.5, gt=0, description="a point within this of the target "
+                                 "counts for the sampled search's consensus")
     loop_search_deg: float = Field(10.0, ge=0)
     loop_search_step_deg: float = Field(2.5, gt=0)
     loop_min_fitness: float = Field(0.6, gt=0, le=1)
@@ -229,7 +234,8 @@ class SlamConfig(_Section):
                                              "(ICP and loops): sonar points are not "
                                              "independent: inflate the match covariance")
     pcm_chi2: float = Field(11.34, gt=0, description="chi2(0.99, 3), Bruce's PCM threshold")
-    pcm_min_clique: int = Field(2, ge=1, description="consistent loops needed to accept")
+    pcm_min_clique: int = Field(3, ge=1, description="consistent loops (of distinct new "
+                                "keyframes) needed to accept")
     pcm_window: int = Field(10, ge=1, description="keyframes a candidate waits for partners")
     robust_kernel: str = Field("cauchy:1.0", description="for loop factors; '' for none")
     occupancy_resolution_m: float = Field(0.2, gt=0, description="paper: 0.2 m")

@@ -141,6 +141,13 @@ class Slam:
             self.backend.add(Factor(kind="odometry", keys=(key - 1, key),
                                     measurement=_pose(odometry), covariance=_cov9(self._odo_cov)))
             self._sequential_match(key, odometry)
+        if cfg.heading_sigma_rad > 0:
+            # the IMU's heading is absolute: without it the graph's heading variance would
+            # random-walk with the odometry's, and every marginal would grow without bound
+            big = 1e6
+            self.backend.add(Factor(kind="prior", keys=(key,), measurement=_pose(dr),
+                                    covariance=_cov9(np.diag([big, big,
+                                                              cfg.heading_sigma_rad**2]))))
         self.backend.update()
         closed = self._loop_closures(key)
         if closed:
@@ -201,7 +208,7 @@ class Slam:
                                  math.radians(3 * cfg.loop_search_deg)))
         start, _ = registration.sampled_search(
             source, target, guess, half_m, cfg.loop_search_step_m, half_rad,
-            math.radians(cfg.loop_search_step_deg), cfg.icp_max_distance_m)
+            math.radians(cfg.loop_search_step_deg), cfg.loop_inlier_m)
         match = registration.icp(source, target, start, cfg.icp_max_distance_m)
         if match.fitness < cfg.loop_min_fitness or match.inliers < cfg.loop_min_points:
             return None
