@@ -205,7 +205,7 @@ def bench_mapper(worlds: list[str], repeats: int, console: Console) -> dict[str,
     params = params_of(cfg)
     priors = {}
     for world in worlds:
-        path = Path("recordings") / f"explore-{world}-0.mcap"
+        path = Path("recordings") / f"explore-{Path(world).stem}-0.mcap"
         if not path.exists():
             console.print(f"no prior for {world}: exploring it first ({path})")
             explore_cfg = load_config(mission={"world": world, "route": "explore"},
@@ -232,5 +232,65 @@ def bench_mapper(worlds: list[str], repeats: int, console: Console) -> dict[str,
             results[name] = {"keyframes": len(g.keys), "cells": int(vm.cov_xx.size),
                              "build_s": med}
             table.add_row(name, str(len(g.keys)), str(vm.cov_xx.size), f"{med:.3f}")
+    Console().print(table)
+    return results
+
+
+def bench_slam(world: str, laps: int, console: Console) -> dict[str, Any]:
+    """Keyframe update time of the SLAM core alone, one core: the sensor stream of the world's
+    exploration recording fed `laps` times (stamps shifted), every keyframe timed."""
+    import json
+
+    import numpy as np
+    from threadpoolctl import threadpool_limits
+
+    from vmnav.shared import topics
+    from vmnav.shared.analysis import recorded_config
+    from vmnav.shared.bus import Envelope
+    from vmnav.shared.recording import iter_envelopes
+    from vmnav.shared.wiring import RunContext, build
+
+    path = Path("recordings") / f"explore-{Path(world).stem}-0.mcap"
+    if not path.exists():
+        console.print(f"no exploration of {world}: exploring it first ({path})")
+        cfg = load_config(mission={"world": world, "route": "explore"},
+                          control={"pose_source": "slam/pose"}, run={"max_sim_time_s": 3600.0})
+        launch("explore", graph("explore"), cfg, "inproc", path)
+    cfg = recorded_config(path) or load_config(mission={"world": world})
+    sensors = [e for e in iter_envelopes(path) if e.topic in (topics.DVL, topics.IMU,
+                                                              topics.SONAR)]
+    duration = sensors[-1].stamp_ns + cfg.run.tick_ns
+    slam = build("slam", RunContext("bench", cfg, ("slam",), None, {}))
+    times: list[float] = []
+    cpus = os.sched_getaffinity(0) if hasattr(os, "sched_getaffinity") else None
+    if cpus:
+        os.sched_setaffinity(0, {min(cpus)})
+    with threadpool_limits(1):
+        for lap in range(laps):
+            i, shift = 0, lap * duration
+            stream = [Envelope(e.topic, e.stamp_ns + shift, e.payload, e.publisher, e.seq)
+                      for e in sensors]
+            for t in range(shift, shift + duration, cfg.run.tick_ns):
+                batch = []
+                while i < len(stream) and stream[i].stamp_ns <= t:
+                    batch.append(stream[i])
+                    i += 1
+                for out in slam.step(t, batch):
+                    if out.topic == topics.timing(slam.name):
+                        times.append(json.loads(out.payload)["wall_s"])
+            console.print(f"lap {lap + 1}/{laps}: {len(times)} keyframes")
+    if cpus:
+        os.sched_setaffinity(0, cpus)
+    ms = np.array(times) * 1e3
+    results: dict[str, Any] = {"world": world, "laps": laps, "keyframes": len(ms)}
+    table = Table("keyframes", "median ms", "p99 ms", title=f"vmnav bench slam ({world})")
+    for at in (100, 500, 1000):
+        window = ms[max(0, at - 25): at + 25]
+        if len(ms) < at:
+            table.add_row(str(at), "not reached", f"({len(ms)} keyframes)")
+            continue
+        results[f"at_{at}"] = {"median_ms": float(np.median(window)),
+                               "p99_ms": float(np.percentile(window, 99))}
+        table.add_row(str(at), f"{np.median(window):.1f}", f"{np.percentile(window, 99):.1f}")
     Console().print(table)
     return results

@@ -568,6 +568,22 @@ def bench_mapper(
         print(json.dumps(results))
 
 
+@bench_app.command("slam")
+def bench_slam(
+    world: Annotated[str, typer.Option(callback=_check_world, help="whose exploration to "
+                                       "replay (explored first when missing)")] = "marina",
+    laps: Annotated[int, typer.Option(min=1, help="times the sensor stream is fed")] = 3,
+    json_out: Annotated[bool, typer.Option("--json", help="print JSON")] = False,
+) -> None:
+    """SLAM keyframe update time (registration, loop search, iSAM2, marginals, map), median and
+    p99 around 100, 500 and 1000 keyframes, on one core."""
+    from vmnav.cli.bench import bench_slam as run_bench
+
+    results = run_bench(world, laps, console)
+    if json_out:
+        print(json.dumps(results))
+
+
 def main() -> None:
     try:
         app()

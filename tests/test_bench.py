@@ -21,3 +21,18 @@ def test_bench_bus_reports_its_figures():
     for key in ("ticks_per_s_inproc", "ticks_per_s_zenoh", "throughput_1kb_msgs_per_s",
                 "throughput_100kb_mb_per_s", "latency_1kb_ms"):
         assert figures[key] > 0
+
+
+def test_bench_slam_explores_when_needed_and_times_keyframes(tmp_path):
+    import subprocess
+    from pathlib import Path
+
+    from .conftest import VMNAV
+
+    pool = Path(__file__).parent / "fixtures" / "pool.toml"
+    proc = subprocess.run([*VMNAV, "bench", "slam", "--world", str(pool), "--laps", "1",
+                           "--json"], capture_output=True, text=True, timeout=600, cwd=tmp_path)
+    assert proc.returncode == 0, proc.stderr
+    figures = json.loads(proc.stdout.strip().splitlines()[-1])
+    assert figures["keyframes"] > 20
+    assert (tmp_path / "recordings" / "explore-pool-0.mcap").exists()
