@@ -293,7 +293,8 @@ def explore(
         f"[bold]{summary['state']}[/] after {summary['sim_time_s']:.0f} s simulated, "
         f"{report.distance_m:.0f} m; {report.keyframes} keyframes, {report.icp_factors} ICP "
         f"factors, loop closures {report.loops_accepted} accepted / {report.loops_rejected} "
-        f"rejected; position RMSE: SLAM {report.slam_rmse_m:.2f} m, dead reckoning "
+        f"rejected; position RMSE: SLAM {report.slam_rmse_m:.2f} m online, "
+        f"{report.graph_rmse_m:.2f} m in the final graph, dead reckoning "
         f"{report.dead_reckoning_rmse_m:.2f} m; worst accepted loop {report.worst_loop_error_m:.2f}"
         f" m off the truth; mean NEES {report.mean_nees:.2f} (2-DOF); recorded to {out_file}")
     if json_out:

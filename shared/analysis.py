@@ -118,7 +118,8 @@ class SlamReport:
     icp_factors: int
     loops_accepted: int
     loops_rejected: int
-    slam_rmse_m: float
+    slam_rmse_m: float  # the online estimate (slam/pose), what guidance steered on
+    graph_rmse_m: float  # the final, smoothed keyframe poses: what a mission loads as its prior
     dead_reckoning_rmse_m: float
     worst_loop_error_m: float  # accepted loop measurement against the truth
     mean_nees: float  # keyframe positions, 2-DOF (expected value 2)
@@ -174,9 +175,11 @@ def slam_report(path: Path, allow_truncated: bool = False) -> SlamReport:
         e = np.array(pose[:2]) - truth[:2]
         nees.append(float(e @ np.linalg.solve(pos_cov, e)))
     kinds = [f.kind for f in graph.factors]
+    kf_err = np.array(graph.poses)[:, :2] - truth_kf[:, :2]
     return SlamReport(
         distance_m=run.truth.length_m, keyframes=len(graph.keys),
         icp_factors=kinds.count("icp"), loops_accepted=kinds.count("loop"),
         loops_rejected=graph.loops_rejected, slam_rmse_m=slam_rmse,
+        graph_rmse_m=float(np.sqrt(np.mean(np.sum(kf_err**2, axis=1)))),
         dead_reckoning_rmse_m=dr_rmse, worst_loop_error_m=worst,
         mean_nees=float(np.mean(nees)) if nees else float("nan"))
