@@ -27,7 +27,7 @@ def _ring_walls(ring: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
 
 
 class WorldGeometry:
-    def __init__(self, world: World, circle_segments: int = 48) -> None:
+    def __init__(self, world: World) -> None:
         self.world = world
         self.shapes = world.shapes()
         self.union = unary_union(self.shapes)
