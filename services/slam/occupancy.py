@@ -58,7 +58,9 @@ class DeformableOccupancy:
         keyframe overlap, and each rebuild places every point again."""
         if len(local) == 0:
             return local.astype(np.float32).reshape(0, 2)
-        cells = np.unique(np.floor(local / self.res).astype(np.int64), axis=0)
+        ij = np.floor(local / self.res).astype(np.int64)
+        key = np.unique((ij[:, 0] << 32) + (ij[:, 1] & 0xFFFFFFFF))  # 1-D keys: a fast unique
+        cells = np.column_stack([key >> 32, (key & 0xFFFFFFFF).astype(np.int32)])
         return ((cells + 0.5) * self.res).astype(np.float32)
 
     def rebuild(self, poses: dict[int, tuple[float, float, float]]) -> None:
