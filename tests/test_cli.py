@@ -151,9 +151,10 @@ def test_ctrl_c_on_the_launcher_stops_the_run_and_finishes_the_recording(tmp_pat
     proc = subprocess.Popen([*VMNAV, "demo", "--max-sim-time", "100000", "--config", str(cfg),
                              "--record", str(record)], stdout=subprocess.PIPE,
                             stderr=subprocess.PIPE, text=True)
-    deadline = time.monotonic() + 60
+    deadline = time.monotonic() + 240  # a loaded machine starts the services slowly
     while (not record.exists() or record.stat().st_size < 20_000) and time.monotonic() < deadline:
         time.sleep(0.2)
+    assert record.exists() and record.stat().st_size >= 20_000, "the run never got going"
     proc.send_signal(signal.SIGINT)
     _, err = proc.communicate(timeout=60)
     assert proc.returncode == 0, err
