@@ -3,6 +3,10 @@
 #   docker compose up                 # runs the toy demo as run "compose"
 #   VMNAV_RUN_ID=trial7 docker compose up
 #   docker compose --profile drive up # the AUV: sim + guidance/control, launched by `vmnav drive`
+#   docker compose --profile mission up
+#                                     # a mission (sim, slam, mapper, planner, control) on the
+#                                     # prior ./recordings/explore-marina-0.mcap (make it first
+#                                     # with `vmnav explore marina`), launched by `vmnav mission`
 #
 # The launcher only coordinates (--attach); every service joins the router through
 # deploy/zenoh-peer.json5. The recorder writes ./recordings/<run id>.mcap on the host.
@@ -61,12 +65,40 @@ services:
 
   sim:
     <<: *vmnav
-    profiles: [drive]
+    profiles: [drive, mission]
     command: ["vmnav", "service", "sim", "--namespace", "${VMNAV_RUN_ID:-compose}",
               "--zenoh-config", "/etc/vmnav/zenoh.json5"]
 
   control:
     <<: *vmnav
-    profiles: [drive]
+    profiles: [drive, mission]
     command: ["vmnav", "service", "control", "--namespace", "${VMNAV_RUN_ID:-compose}",
+              "--zenoh-config", "/etc/vmnav/zenoh.json5"]
+
+  # a mission (docker compose --profile mission up): the services below, sim, control, recorder
+  mission-launcher:
+    <<: *vmnav
+    profiles: [mission]
+    command: ["vmnav", "mission", "marina", "--goal", "${VMNAV_GOAL:-1}",
+              "--planner", "${VMNAV_PLANNER:-vm}", "--attach",
+              "--run-id", "${VMNAV_RUN_ID:-compose}", "--zenoh-config", "/etc/vmnav/zenoh.json5",
+              "--prior", "recordings/explore-marina-0.mcap",
+              "--record", "recordings/${VMNAV_RUN_ID:-compose}.mcap"]
+
+  slam:
+    <<: *vmnav
+    profiles: [mission]
+    command: ["vmnav", "service", "slam", "--namespace", "${VMNAV_RUN_ID:-compose}",
+              "--zenoh-config", "/etc/vmnav/zenoh.json5"]
+
+  mapper:
+    <<: *vmnav
+    profiles: [mission]
+    command: ["vmnav", "service", "mapper", "--namespace", "${VMNAV_RUN_ID:-compose}",
+              "--zenoh-config", "/etc/vmnav/zenoh.json5"]
+
+  planner:
+    <<: *vmnav
+    profiles: [mission]
+    command: ["vmnav", "service", "planner", "--namespace", "${VMNAV_RUN_ID:-compose}",
               "--zenoh-config", "/etc/vmnav/zenoh.json5"]

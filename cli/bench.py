@@ -191,6 +191,18 @@ def synthetic_prior(keyframes: int, width_m: float, height_m: float):  # type: i
     return graph, OccupancyGrid(0, (0.0, 0.0), 0.2, grid)
 
 
+def prior_of(world: str, console: Console) -> Path:
+    """The world's seed-0 exploration, explored first when it is missing."""
+    path = Path("recordings") / f"explore-{Path(world).stem}-0.mcap"
+    if not path.exists():
+        console.print(f"no prior for {world}: exploring it first ({path})")
+        explore_cfg = load_config(mission={"world": world, "route": "explore"},
+                                  control={"pose_source": "slam/pose"},
+                                  run={"max_sim_time_s": 3600.0})
+        launch("explore", graph("explore"), explore_cfg, "inproc", path)
+    return path
+
+
 def bench_mapper(worlds: list[str], repeats: int, console: Console) -> dict[str, Any]:
     """Virtual-map build time (median of `repeats`) for the worlds' exploration priors and for a
     synthetic 1000-keyframe prior over 300 x 200 m, on one core."""
@@ -205,13 +217,7 @@ def bench_mapper(worlds: list[str], repeats: int, console: Console) -> dict[str,
     params = params_of(cfg)
     priors = {}
     for world in worlds:
-        path = Path("recordings") / f"explore-{Path(world).stem}-0.mcap"
-        if not path.exists():
-            console.print(f"no prior for {world}: exploring it first ({path})")
-            explore_cfg = load_config(mission={"world": world, "route": "explore"},
-                                      control={"pose_source": "slam/pose"},
-                                      run={"max_sim_time_s": 3600.0})
-            launch("explore", graph("explore"), explore_cfg, "inproc", path)
+        path = prior_of(world, console)
         last = {}
         for env in iter_envelopes(path):
             if env.topic in (topics.SLAM_GRAPH, topics.SLAM_OCCUPANCY):
@@ -292,5 +298,85 @@ def bench_slam(world: str, laps: int, console: Console) -> dict[str, Any]:
         results[f"at_{at}"] = {"median_ms": float(np.median(window)),
                                "p99_ms": float(np.percentile(window, 99))}
         table.add_row(str(at), f"{np.median(window):.1f}", f"{np.percentile(window, 99):.1f}")
+    Console().print(table)
+    return results
+
+
+def bench_planner(worlds: list[str], positions: int, console: Console) -> dict[str, Any]:
+    """Per replan, on one core: the wall time of the utility evaluation of all candidates (the
+    paper's Table I measure) and of the replan's A* searches, for VM and SD, replanning from
+    `positions` points along each world's exploration route to each of its three goals, on the
+    world's prior (its occupancy map and virtual map)."""
+    import numpy as np
+    from threadpoolctl import threadpool_limits
+
+    from vmnav.services.mapper.builder import build
+    from vmnav.services.mapper.service import params_of
+    from vmnav.services.planner.actions import point_along
+    from vmnav.services.planner.core import Planner
+    from vmnav.services.planner.strategies import make_strategy
+    from vmnav.shared import topics
+    from vmnav.shared.bus import Envelope
+    from vmnav.shared.messages import Goal, PoseEstimate
+    from vmnav.shared.prior import load_prior
+    from vmnav.shared.world import load_world
+
+    cfg = load_config()
+    pc = cfg.planner
+    results: dict[str, Any] = {"positions": positions}
+    table = Table("world", "planner", "replans", "candidates (median)",
+                  "utility ms median", "utility ms p90", "per candidate ms", "A* ms median",
+                  title="vmnav bench planner (one core)")
+    for world_name in worlds:
+        world = load_world(world_name)
+        prior = load_prior(prior_of(world_name, console))
+        vmap = build(prior.graph, prior.occupancy, params_of(cfg), 0)
+        route = np.array(world.explore, dtype=float)
+        length = float(np.hypot(*np.diff(route, axis=0).T).sum())
+        starts = [point_along(route, s)[0] for s in np.linspace(0, length, positions + 2)[1:-1]]
+        results[world.name] = {}
+        for strategy in ("vm", "sd"):
+            planner = Planner("planner", pc, make_strategy(strategy, pc.alpha_per_m,
+                                                           pc.utility_step_m),
+                              world.bounds_m, 0)
+            utility, astar, ncand = [], [], []
+            with threadpool_limits(1):
+                for g in (1, 2, 3):
+                    gx, gy = world.goal(g)
+                    for k, p in enumerate(starts):
+                        inbox = [Envelope.wrap(topics.SLAM_POSE, 0, PoseEstimate(
+                            x_m=float(p[0]), y_m=float(p[1]), yaw_rad=0.0,
+                            covariance=(0.01, 0, 0, 0, 0.01, 0, 0, 0, 0.001)))]
+                        if planner.goal is None:
+                            inbox += [Envelope.wrap(topics.GOAL, 0, Goal(
+                                x_m=gx, y_m=gy, tolerance_m=world.goal_tolerance_m)),
+                                Envelope.wrap(topics.SLAM_OCCUPANCY, 0, prior.occupancy),
+                                Envelope.wrap(topics.VIRTUAL_MAP, 0, vmap)]
+                        planner.goal = Goal(x_m=gx, y_m=gy, tolerance_m=world.goal_tolerance_m)
+                        planner.current, planner.finished, planner.visited = None, False, []
+                        outs = planner.step(k, inbox)
+                        for e in outs:
+                            if e.topic == topics.timing("planner"):
+                                m = e.decode()
+                                if m.name == "utility":
+                                    utility.append(m.wall_s * 1e3)
+                                elif m.name == "astar":
+                                    astar.append(m.wall_s * 1e3)
+                            elif e.topic == topics.CANDIDATES:
+                                ncand.append(len(e.decode().candidates))
+            if not utility:
+                console.print(f"{world.name} {strategy}: no replan succeeded")
+                continue
+            u = np.array(utility)
+            per = float(np.median(u / np.array(ncand)))
+            row = {"replans": len(u), "candidates_median": float(np.median(ncand)),
+                   "utility_ms_median": float(np.median(u)),
+                   "utility_ms_p90": float(np.percentile(u, 90)),
+                   "utility_ms_per_candidate": per,
+                   "astar_ms_median": float(np.median(astar))}
+            results[world.name][strategy] = row
+            table.add_row(world.name, strategy, str(len(u)), f"{row['candidates_median']:.0f}",
+                          f"{row['utility_ms_median']:.3f}", f"{row['utility_ms_p90']:.3f}",
+                          f"{per:.3f}", f"{row['astar_ms_median']:.2f}")
     Console().print(table)
     return results

@@ -84,6 +84,11 @@ RunnerOpt = Annotated[str, typer.Option(callback=_check_runner, help=RUNNER_HELP
 MaxSimOpt = Annotated[float, typer.Option(min=0.1, help="simulated seconds at most")]
 ConfigOpt = Annotated[Path | None, typer.Option(help="TOML or JSON config file")]
 JsonSummaryOpt = Annotated[bool, typer.Option("--json", help="print a JSON summary last")]
+RunIdOpt = Annotated[str | None, typer.Option(help="namespace of the run [default: new]")]
+ZenohConfigOpt = Annotated[Path | None, typer.Option(help="Zenoh JSON5 config: join a router "
+                                                     "instead of hosting one")]
+SpawnOpt = Annotated[bool, typer.Option("--spawn/--attach", help="start the service processes; "
+                                        "--attach: they are started elsewhere (compose.yaml)")]
 
 
 @app.command(rich_help_panel="Run")
@@ -95,12 +100,9 @@ def demo(
     max_sim_time: MaxSimOpt = 60.0,
     config: ConfigOpt = None,
     json_out: JsonSummaryOpt = False,
-    run_id: Annotated[str | None, typer.Option(help="namespace of the run [default: new]")] = None,
-    zenoh_config: Annotated[Path | None, typer.Option(help="Zenoh JSON5 config: join a "
-                                                      "router instead of hosting one")] = None,
-    spawn: Annotated[bool, typer.Option("--spawn/--attach", help="start the service processes; "
-                                        "--attach: they are "
-                                        "started elsewhere (compose.yaml)")] = True,
+    run_id: RunIdOpt = None,
+    zenoh_config: ZenohConfigOpt = None,
+    spawn: SpawnOpt = True,
 ) -> None:
     """Drive the toy plant to its target with the toy controller, recorded: the foundation's demo
     of the bus, the runners and the recorder (the real mission arrives with the planner)."""
@@ -153,6 +155,8 @@ def _run_with_progress(graph_name, services, cfg, runner, record,  # type: ignor
             if (t_ns // cfg.run.tick_ns) % 10 == 0:
                 text = (f"{status.state}, {status.distance_m:.1f} m, "
                         f"{status.distance_to_goal_m:.1f} m to go") if status else ""
+                if status is not None and status.uncertainty >= 0:
+                    text += f", det(Sigma)^(1/3) {status.uncertainty:.3f}"
                 bar.update(task, completed=min(t_ns / 1e9, total), status=text)
 
         return launch(graph_name, services, cfg, runner, record, on_tick, run_id, spawn)
@@ -199,11 +203,9 @@ def drive(
     max_sim_time: MaxSimOpt = 3600.0,
     config: ConfigOpt = None,
     json_out: JsonSummaryOpt = False,
-    run_id: Annotated[str | None, typer.Option(help="namespace of the run [default: new]")] = None,
-    zenoh_config: Annotated[Path | None, typer.Option(help="Zenoh JSON5 config: join a "
-                                                      "router instead of hosting one")] = None,
-    spawn: Annotated[bool, typer.Option("--spawn/--attach", help="start the service processes; "
-                                        "--attach: they are started elsewhere")] = True,
+    run_id: RunIdOpt = None,
+    zenoh_config: ZenohConfigOpt = None,
+    spawn: SpawnOpt = True,
 ) -> None:
     """Drive a route of ENV in closed loop (sim + guidance/control) and record it."""
     import numpy as np
@@ -260,6 +262,37 @@ def drive(
         print(json.dumps(summary))
 
 
+def _explore(env: str, seed: int, out_file: Path, runner: str, max_sim_time: float,
+             config: Path | None) -> dict:  # type: ignore[type-arg]
+    """Run the exploration of ENV and report its SLAM against the recorded truth."""
+    from vmnav.shared.analysis import slam_report
+    from vmnav.shared.config import load_config
+    from vmnav.shared.wiring import graph
+
+    cfg = load_config(config, run={"seed": seed, "max_sim_time_s": max_sim_time},
+                      mission={"world": env, "route": "explore"},
+                      control={"pose_source": "slam/pose"})
+    result = _run_with_progress("explore", graph("explore"), cfg, runner, out_file)
+    report = slam_report(out_file)
+    summary = {"env": Path(env).stem, "seed": seed, "runner": runner,
+               "state": result.status.state if result.status else "none",
+               "sim_time_s": result.end_ns / 1e9, **report.to_json(),
+               "recording": str(out_file)}
+    console.print(
+        f"[bold]{summary['state']}[/] after {summary['sim_time_s']:.0f} s simulated, "
+        f"{report.distance_m:.0f} m; {report.keyframes} keyframes, {report.icp_factors} ICP "
+        f"factors, loop closures {report.loops_accepted} accepted / {report.loops_rejected} "
+        f"rejected; position RMSE: SLAM {report.slam_rmse_m:.2f} m online, "
+        f"{report.graph_rmse_m:.2f} m in the final graph, dead reckoning "
+        f"{report.dead_reckoning_rmse_m:.2f} m; worst accepted loop {report.worst_loop_error_m:.2f}"
+        f" m off the truth; mean NEES {report.mean_nees:.2f} (2-DOF); recorded to {out_file}")
+    return summary
+
+
+def _exploration_path(env: str, seed: int) -> Path:
+    return Path("recordings") / f"explore-{Path(env).stem}-{seed}.mcap"
+
+
 @app.command(rich_help_panel="Run")
 def explore(
     env: EnvArg,
@@ -274,31 +307,244 @@ def explore(
 ) -> None:
     """The prior exploration: drive ENV's exploration route with sonar SLAM in the loop
     (guidance on slam/pose), record it, and report SLAM against the recorded truth."""
-    from vmnav.shared.analysis import slam_report
-    from vmnav.shared.config import load_config
-    from vmnav.shared.wiring import graph
-
-    cfg = load_config(config, run={"seed": seed, "max_sim_time_s": max_sim_time},
-                      mission={"world": env, "route": "explore"},
-                      control={"pose_source": "slam/pose"})
-    name = Path(env).stem
-    out_file = out_file or Path("recordings") / f"explore-{name}-{seed}.mcap"
-    result = _run_with_progress("explore", graph("explore"), cfg, runner, out_file)
-    report = slam_report(out_file)
-    summary = {"env": name, "seed": seed, "runner": runner,
-               "state": result.status.state if result.status else "none",
-               "sim_time_s": result.end_ns / 1e9, **report.to_json(),
-               "recording": str(out_file)}
-    console.print(
-        f"[bold]{summary['state']}[/] after {summary['sim_time_s']:.0f} s simulated, "
-        f"{report.distance_m:.0f} m; {report.keyframes} keyframes, {report.icp_factors} ICP "
-        f"factors, loop closures {report.loops_accepted} accepted / {report.loops_rejected} "
-        f"rejected; position RMSE: SLAM {report.slam_rmse_m:.2f} m online, "
-        f"{report.graph_rmse_m:.2f} m in the final graph, dead reckoning "
-        f"{report.dead_reckoning_rmse_m:.2f} m; worst accepted loop {report.worst_loop_error_m:.2f}"
-        f" m off the truth; mean NEES {report.mean_nees:.2f} (2-DOF); recorded to {out_file}")
+    summary = _explore(env, seed, out_file or _exploration_path(env, seed), runner,
+                       max_sim_time, config)
     if json_out:
         print(json.dumps(summary))
+
+
+def _check_planner(value: str) -> str:
+    from vmnav.services.planner.strategies import STRATEGIES
+
+    if value == "em":
+        raise typer.BadParameter("em (full belief propagation) is not written yet; use vm or sd")
+    if value not in STRATEGIES:
+        raise typer.BadParameter(f"choose one of {', '.join(STRATEGIES)}")
+    return value
+
+
+PlannerOpt = Annotated[str, typer.Option("--planner", callback=_check_planner,
+                                         help="vm: virtual-map utility (the paper's); sd: "
+                                         "shortest distance")]
+
+
+def _check_goal_in_world(env: str, goal: int) -> tuple[float, float]:
+    from shapely.geometry import Point
+
+    from vmnav.shared.world import load_world
+
+    world = load_world(env)
+    gx, gy = world.goal(goal)
+    x0, y0, x1, y1 = world.bounds_m
+    if not (x0 <= gx <= x1 and y0 <= gy <= y1):
+        raise typer.BadParameter(f"goal {goal} of {world.name} ({gx:g}, {gy:g}) lies outside "
+                                 f"the world ({x0:g}..{x1:g} by {y0:g}..{y1:g} m)",
+                                 param_hint="--goal")
+    for shape in world.shapes():
+        if shape.contains(Point(gx, gy)):
+            raise typer.BadParameter(f"goal {goal} of {world.name} ({gx:g}, {gy:g}) lies inside "
+                                     "a structure; move it in the world file",
+                                     param_hint="--goal")
+    return gx, gy
+
+
+@app.command(rich_help_panel="Run")
+def mission(
+    env: EnvArg,
+    goal: Annotated[int, typer.Option(min=1, max=3, help="the world's goal 1, 2 or 3")] = 1,
+    planner: PlannerOpt = "vm",
+    seed: SeedOpt = 0,
+    prior: Annotated[Path | None, typer.Option(help="the prior exploration recording "
+                                               "[default: recordings/explore-<env>-<seed>.mcap, "
+                                               "explored first when missing]")] = None,
+    runner: RunnerOpt = "zenoh",
+    record: Annotated[Path | None, typer.Option(help="MCAP file to write [default: recordings/"
+                                                "mission-<env>-<goal>-<planner>-<seed>.mcap]")]
+    = None,
+    max_sim_time: MaxSimOpt = 1800.0,
+    config: ConfigOpt = None,
+    json_out: JsonSummaryOpt = False,
+    run_id: RunIdOpt = None,
+    zenoh_config: ZenohConfigOpt = None,
+    spawn: SpawnOpt = True,
+) -> None:
+    """Plan and drive to a goal of ENV under uncertainty, starting SLAM and the virtual map from
+    a prior exploration; record it, draw it (PNG beside the recording) and report it.
+
+    Exits 0 when the goal is reached, 1 when the mission failed or ran out of time."""
+    from vmnav.shared.analysis import mission_report
+    from vmnav.shared.config import load_config
+    from vmnav.shared.prior import load_prior
+    from vmnav.shared.wiring import graph
+
+    _check_goal_in_world(env, goal)
+    name = Path(env).stem
+    if prior is None:
+        prior = _exploration_path(env, seed)
+        if not prior.exists():
+            console.print(f"no exploration of {name} with seed {seed} yet: exploring first "
+                          f"({prior})")
+            _explore(env, seed, prior, runner, 3600.0, config)
+    with console.status(f"reading the prior {prior}"):
+        loaded = load_prior(prior)
+    if loaded.world is not None and Path(loaded.world).stem != name:
+        raise typer.BadParameter(f"{prior} explored {Path(loaded.world).stem}, not {name}",
+                                 param_hint="--prior")
+    cfg = load_config(config, run={"seed": seed, "max_sim_time_s": max_sim_time},
+                      mission={"world": env, "route": "planner", "goal": goal,
+                               "prior": str(prior)},
+                      planner={"strategy": planner}, control={"pose_source": "slam/pose"},
+                      zenoh={"config_file": zenoh_config} if zenoh_config else {})
+    record = record or Path("recordings") / f"mission-{name}-{goal}-{planner}-{seed}.mcap"
+    wall0 = time.perf_counter()
+    result = _run_with_progress("mission", graph("mission"), cfg, runner, record, run_id, spawn)
+    wall = time.perf_counter() - wall0
+    if not spawn:
+        console.print(f"run {run_id or 'mission'} finished "
+                      f"({result.status.state if result.status else 'no status'}); the recorder "
+                      f"wrote {record}")
+        return
+    report = mission_report(record)
+    status = result.status
+    state = status.state if status else "none"
+    png = _draw_mission(record, env, f"{name}, goal {goal}, {planner} planner, seed {seed}")
+    summary = {"env": name, "goal": goal, "planner": planner, "seed": seed, "runner": runner,
+               "reached": state == "reached", "state": state,
+               "reason": status.reason if status else result.stop_reason,
+               "sim_time_s": result.end_ns / 1e9, "wall_s": round(wall, 2), **report.to_json(),
+               "prior": str(prior), "recording": str(record), "png": str(png)}
+    console.print(
+        f"[bold]{state}[/] {summary['reason']} after {summary['sim_time_s']:.0f} s simulated "
+        f"({wall:.0f} s wall), {report.distance_m:.0f} m, {report.replans} replans "
+        f"({report.revisits} place-revisiting), {report.loops_accepted} loop closures; pose "
+        f"uncertainty det(Sigma)^(1/3) mean {report.uncertainty_mean:.3f}, max "
+        f"{report.uncertainty_max:.3f}, final {report.uncertainty_final:.3f}; position RMSE "
+        f"{report.rmse_m:.2f} m, final error {report.final_error_m:.2f} m; utility evaluation "
+        f"{report.utility_ms_mean:.2f} ms per replan; recorded to {record}, drawn in {png}")
+    if json_out:
+        print(json.dumps(summary))
+    if state != "reached":
+        raise typer.Exit(1)
+
+
+def _draw_mission(record: Path, env: str, title: str) -> Path:
+    """The mission's PNG beside its recording, with the candidates of its first replan that
+    chose a place-revisiting action (else of its first replan)."""
+    from vmnav.cli.plots import plot_mission
+    from vmnav.shared import topics
+    from vmnav.shared.analysis import mission_trace
+    from vmnav.shared.recording import iter_envelopes
+    from vmnav.shared.world import load_world
+
+    vmap = shown = first = None
+    for env_ in iter_envelopes(record):
+        if env_.topic == topics.VIRTUAL_MAP and vmap is None:
+            vmap = env_.decode()
+        elif env_.topic == topics.CANDIDATES:
+            c = env_.decode()
+            first = first or c
+            if shown is None and c.candidates and c.candidates[c.chosen].kind == "pr":
+                shown = c
+    png = record.with_suffix(".png")
+    return plot_mission(vmap, load_world(env), mission_trace(record), shown or first, title, png)
+
+
+@app.command(rich_help_panel="Recordings")
+def replan(
+    file: Annotated[Path, typer.Argument(help="a mission recording (vmnav mission)")],
+    planner: Annotated[str | None, typer.Option("--planner", help="vm or sd "
+                                                "[default: the recorded one]")] = None,
+    out_file: Annotated[Path | None, typer.Option("--out", help="recording of the new planner "
+                                                  "outputs [default: FILE.replan-<planner>"
+                                                  ".mcap]")] = None,
+    json_out: JsonSummaryOpt = False,
+) -> None:
+    """Re-plan a mission offline: feed its recorded planner inputs, tick by tick, to a fresh
+    planner, write the new planner outputs to a recording, and compare every replan's decision
+    with the recorded one. With the recorded planner and config they must all be equal (exit 1
+    if not); with another planner the table shows where it would have chosen differently."""
+    from rich.progress import Progress
+
+    from vmnav.shared import topics
+    from vmnav.shared.analysis import recorded_config
+    from vmnav.shared.errors import RecordingError
+    from vmnav.shared.offline import rerun
+    from vmnav.shared.recording import RecordingWriter, iter_envelopes, read_metadata
+    from vmnav.shared.wiring import RunContext
+
+    cfg = recorded_config(file)
+    if cfg is None:
+        raise RecordingError(f"{file} has no vmnav.config metadata: not a vmnav run")
+    if cfg.mission.route != "planner":
+        raise RecordingError(f"{file} is not a mission recording (its route is "
+                             f"{cfg.mission.route!r}); record one with vmnav mission")
+    recorded_planner = cfg.planner.strategy
+    planner = _check_planner(planner) if planner else recorded_planner
+    new_cfg = cfg.with_overrides(planner={"strategy": planner})
+    out_file = out_file or file.with_suffix(f".replan-{planner}.mcap")
+    watched = (topics.PATH, topics.CANDIDATES)
+    recorded = [e for e in iter_envelopes(file) if e.topic in watched and e.publisher == "planner"]
+    ctx = RunContext("replan", new_cfg, ("planner",))
+    meta = read_metadata(file)
+    meta["vmnav.config"] = {"json": new_cfg.to_json()}
+    meta["vmnav.replan"] = {"source": str(file), "planner": planner,
+                            "recorded_planner": recorded_planner}
+    writer = RecordingWriter(out_file, meta)
+    new: list = []  # type: ignore[type-arg]
+    try:
+        with Progress(console=console, transient=True) as bar:
+            task = bar.add_task("re-planning", total=None)
+
+            def on_tick(k: int, n: int) -> None:
+                if k % 100 == 0:
+                    bar.update(task, completed=k, total=n)
+
+            for env in rerun(file, "planner", ctx, on_tick):
+                writer.write(env)
+                if env.topic in watched:
+                    new.append(env)
+    finally:
+        writer.close()
+
+    def decisions(envs: list) -> dict[int, tuple[int, object]]:  # type: ignore[type-arg]
+        return {m.replan: (e.stamp_ns, m) for e in envs if e.topic == topics.PATH
+                for m in [e.decode()]}
+
+    old_d, new_d = decisions(recorded), decisions(new)
+    identical = [(e.topic, e.stamp_ns, e.payload) for e in recorded] == [
+        (e.topic, e.stamp_ns, e.payload) for e in new]
+    rows = []
+    for n in sorted(set(old_d) | set(new_d)):
+        o, w = old_d.get(n), new_d.get(n)
+
+        def show(d) -> str:  # type: ignore[no-untyped-def]
+            if d is None:
+                return "-"
+            m = d[1]
+            return f"{m.kind} ({m.waypoint[0]:.1f}, {m.waypoint[1]:.1f})" if m.kind != "none" \
+                else f"failed: {m.reason}"
+
+        same = o is not None and w is not None and o[0] == w[0] and o[1] == w[1]
+        rows.append({"replan": n, "t_s": (o or w)[0] / 1e9, "recorded": show(o), "new": show(w),
+                     "same": same})
+    table = Table("replan", "t (s)", f"recorded ({recorded_planner})", f"new ({planner})", "same")
+    for r in rows:
+        table.add_row(str(r["replan"]), f"{r['t_s']:.1f}", r["recorded"], r["new"],
+                      "yes" if r["same"] else "[bold]no[/]")
+    out.print(table)
+    differ = sum(not r["same"] for r in rows)
+    console.print(f"{len(rows) - differ} of {len(rows)} replans chose the same; outputs "
+                  f"{'identical to' if identical else 'differ from'} the recording's; "
+                  f"written to {out_file}")
+    if json_out:
+        print(json.dumps({"recording": str(file), "planner": planner,
+                          "recorded_planner": recorded_planner, "replans": len(rows),
+                          "same": len(rows) - differ, "identical": identical,
+                          "out": str(out_file), "decisions": rows}))
+    if planner == recorded_planner and not identical:
+        console.print("[bold red]error:[/] the same planner and config decided differently: "
+                      "the planner is not deterministic")
+        raise typer.Exit(1)
 
 
 @app.command(rich_help_panel="Recordings")
@@ -565,6 +811,25 @@ def bench_mapper(
         _check_world(w)
     results = run_bench(worlds if worlds is not None else ["marina", "fish-farm",
                                                            "bridge-tunnel"], repeats, console)
+    if json_out:
+        print(json.dumps(results))
+
+
+@bench_app.command("planner")
+def bench_planner(
+    worlds: Annotated[list[str] | None, typer.Option("--world", help="worlds to plan in "
+                                                     "[default: all three]")] = None,
+    positions: Annotated[int, typer.Option(min=1, help="replan positions along each "
+                                           "exploration route (each to all three goals)")] = 20,
+    json_out: Annotated[bool, typer.Option("--json", help="print JSON")] = False,
+) -> None:
+    """Per replan: utility evaluation time of all candidates (the paper's Table I measure) and
+    A* time, VM and SD, on each world's prior (explored first when missing)."""
+    from vmnav.cli.bench import bench_planner as run_bench
+
+    for w in worlds or []:
+        _check_world(w)
+    results = run_bench(worlds or ["marina", "fish-farm", "bridge-tunnel"], positions, console)
     if json_out:
         print(json.dumps(results))
 

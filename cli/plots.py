@@ -83,3 +83,63 @@ def plot_virtual_map(vmap, world: World | None, trajectory: np.ndarray, out: Pat
     fig.savefig(out, dpi=110)
     plt.close(fig)
     return out
+
+
+def _ellipse_points(mean: np.ndarray, cov: np.ndarray, scale: float) -> np.ndarray:
+    vals, vecs = np.linalg.eigh(cov)
+    t = np.linspace(0, 2 * np.pi, 48)
+    circle = np.stack([np.cos(t), np.sin(t)])
+    return (mean[:, None] + vecs @ (np.sqrt(np.maximum(vals, 0))[:, None] * scale * circle)).T
+
+
+def plot_mission(vmap, world: World, trace, candidates, title: str, out: Path,  # type: ignore[no-untyped-def]
+                 ellipse_every_m: float = 15.0) -> Path:
+    """The paper's Fig. 1 (bottom): the virtual map by log det, structures, start and goal, the
+    true and estimated paths, 95 % confidence ellipses along the estimate, and the candidate
+    actions of one replan."""
+    fig, ax = plt.subplots(figsize=(11, 11 * world.size_m[1] / world.size_m[0] + 1))
+    if vmap is not None:
+        rows, cols = vmap.cov_xx.shape
+        x0, y0 = vmap.origin_xy
+        extent = (x0, x0 + cols * vmap.resolution_m, y0, y0 + rows * vmap.resolution_m)
+        image = ax.imshow(vmap.logdet, origin="lower", extent=extent, cmap="viridis",
+                          interpolation="nearest", zorder=1)
+        fig.colorbar(image, ax=ax, shrink=0.7, label="log det Sigma_v (m^4)")
+    draw_world(ax, world)
+    ax.plot(trace.truth[:, 0], trace.truth[:, 1], color="white", lw=1.8, zorder=5,
+            label="true path")
+    ax.plot(trace.estimate[:, 0], trace.estimate[:, 1], color="tab:orange", lw=1.2, ls="--",
+            zorder=5, label="estimated path")
+    scale = np.sqrt(5.991)  # chi2(0.95, 2): the 95 % ellipse
+    next_at = 0.0
+    for d, mean, cov in zip(trace.distance_m, trace.estimate, trace.covariance, strict=True):
+        if d >= next_at:
+            pts = _ellipse_points(mean[:2], cov[:2, :2], scale)
+            ax.plot(pts[:, 0], pts[:, 1], color="tab:pink", lw=0.9, zorder=6)
+            next_at = d + ellipse_every_m
+    if candidates is not None:
+        for i, c in enumerate(candidates.candidates):
+            chosen = i == candidates.chosen
+            path = np.asarray(c.path)
+            ax.plot(path[:, 0], path[:, 1], lw=2.2 if chosen else 0.8, zorder=4,
+                    color="tab:green" if chosen else "0.85", alpha=1.0 if chosen else 0.7)
+            x, y = c.waypoint
+            if c.kind == "pr":
+                ax.annotate("", (x + 4 * np.cos(c.heading_rad), y + 4 * np.sin(c.heading_rad)),
+                            (x, y), arrowprops={"arrowstyle": "->", "color": "magenta", "lw": 2},
+                            zorder=7)
+            else:
+                ax.plot(x, y, "D", color="lime", ms=8, zorder=7)
+        ax.plot([], [], color="tab:green", lw=2.2,
+                label=f"chosen candidate of replan {candidates.replan}")
+        ax.plot([], [], "D", color="lime", label="shortest-distance action")
+        ax.plot([], [], color="magenta", lw=2, label="place-revisiting actions")
+    ax.plot([], [], color="tab:pink", label="95 % confidence ellipses")
+    ax.set_xlabel("x (m, east)")
+    ax.set_ylabel("y (m, north)")
+    ax.set_title(title)
+    ax.legend(loc="upper left", fontsize=8)
+    fig.tight_layout()
+    fig.savefig(out, dpi=110)
+    plt.close(fig)
+    return out

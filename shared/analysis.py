@@ -183,3 +183,96 @@ def slam_report(path: Path, allow_truncated: bool = False) -> SlamReport:
         graph_rmse_m=float(np.sqrt(np.mean(np.sum(kf_err**2, axis=1)))),
         dead_reckoning_rmse_m=dr_rmse, worst_loop_error_m=worst,
         mean_nees=float(np.mean(nees)) if nees else float("nan"))
+
+
+@dataclass
+class MissionTrace:
+    """A mission's estimate against its truth, sample by sample (slam/pose rate)."""
+
+    stamps_ns: np.ndarray
+    distance_m: np.ndarray  # travelled (truth) at each sample
+    estimate: np.ndarray  # (N, 3) x, y, yaw
+    covariance: np.ndarray  # (N, 3, 3), map frame
+    truth: np.ndarray  # (N, 3)
+
+    @property
+    def uncertainty(self) -> np.ndarray:
+        """det(Sigma_x)^(1/3) of the pose covariance: the paper's pose uncertainty metric."""
+        return np.cbrt(np.maximum(np.linalg.det(self.covariance), 0.0))
+
+    @property
+    def error_m(self) -> np.ndarray:
+        return np.hypot(*(self.estimate[:, :2] - self.truth[:, :2]).T)
+
+
+def mission_trace(path: Path, allow_truncated: bool = False) -> MissionTrace:
+    run = load_run(path, allow_truncated)
+    stamps, est, cov = [], [], []
+    for env in iter_envelopes(path, allow_truncated):
+        if env.topic == topics.SLAM_POSE:
+            m = json.loads(env.payload)
+            stamps.append(env.stamp_ns)
+            est.append((m["x_m"], m["y_m"], m["yaw_rad"]))
+            cov.append(m["covariance"])
+    s = np.array(stamps, dtype=np.int64)
+    truth = _truth_pose_at(run, s) if len(s) else np.zeros((0, 3))
+    along = np.concatenate([[0.0], np.cumsum(np.hypot(*np.diff(run.truth.xy, axis=0).T))])
+    idx = np.clip(np.searchsorted(run.truth.stamps_ns, s), 0, max(len(along) - 1, 0))
+    return MissionTrace(s, along[idx] if len(along) else np.zeros(len(s)),
+                        np.array(est, dtype=float).reshape(-1, 3),
+                        np.array(cov, dtype=float).reshape(-1, 3, 3), truth)
+
+
+@dataclass
+class MissionReport:
+    distance_m: float
+    uncertainty_mean: float  # det(Sigma_x)^(1/3), m^(2/3) rad^(1/3)
+    uncertainty_max: float
+    uncertainty_final: float
+    rmse_m: float
+    final_error_m: float
+    replans: int
+    revisits: int  # replans that chose a place-revisiting action
+    utility_ms_mean: float  # wall time of one replan's utility evaluation (all candidates)
+    astar_ms_mean: float
+    loops_accepted: int
+
+    def to_json(self) -> dict[str, float]:
+        return {k: (round(v, 4) if isinstance(v, float) else v) for k, v in self.__dict__.items()}
+
+
+def mission_report(path: Path, allow_truncated: bool = False) -> MissionReport:
+    trace = mission_trace(path, allow_truncated)
+    replans = revisits = 0
+    timing: dict[str, list[float]] = {"utility": [], "astar": []}
+    loops, first_key = 0, None
+    for env in iter_envelopes(path, allow_truncated):
+        if env.topic == topics.PATH:
+            m = json.loads(env.payload)
+            if m["kind"] != "none":
+                replans += 1
+                revisits += m["kind"] == "pr"
+        elif env.topic == topics.timing("planner"):
+            m = json.loads(env.payload)
+            if m["name"] in timing:
+                timing[m["name"]].append(m["wall_s"] * 1e3)
+        elif env.topic == topics.SLAM_GRAPH:
+            m = json.loads(env.payload)
+            if first_key is None:  # the first graph ends with the mission's first keyframe
+                first_key = m["keys"][-1]
+            # loops this mission closed: to keyframes of its own or of the prior
+            loops = sum(f["kind"] == "loop" and max(f["keys"]) > first_key for f in m["factors"])
+    u, e = trace.uncertainty, trace.error_m
+    nan = float("nan")
+    run = load_run(path, allow_truncated)
+    return MissionReport(
+        distance_m=run.truth.length_m,
+        uncertainty_mean=float(u.mean()) if len(u) else nan,
+        uncertainty_max=float(u.max()) if len(u) else nan,
+        uncertainty_final=float(u[-1]) if len(u) else nan,
+        rmse_m=float(np.sqrt(np.mean(e**2))) if len(e) else nan,
+        final_error_m=float(e[-1]) if len(e) else nan,
+        replans=replans, revisits=revisits,
+        utility_ms_mean=float(np.mean(timing["utility"])) if timing["utility"] else nan,
+        astar_ms_mean=float(np.mean(timing["astar"])) if timing["astar"] else nan,
+        loops_accepted=loops)

@@ -260,11 +260,62 @@ class MapperConfig(_Section):
     ray_step_m: float = Field(1.0, gt=0, description="sample spacing along a beam")
     rebuild_on_graph: bool = Field(False, description="the paper builds once per planning run; "
                                    "rebuilding on every new graph is the online-update option")
+    cap_at_prior: bool = Field(True, description="a cell is never reported less certain than the "
+                               "prior: an observation from a badly localised keyframe replaces "
+                               "the prior only where it is better (else unobserved water would "
+                               "look safer than observed)")
+
+
+class PlannerConfig(_Section):
+    """The receding-horizon planner (paper Sec. IV-B, IV-C, Algorithm 1)."""
+
+    strategy: str = Field("vm", pattern="^(vm|sd|em)$", description="vm: virtual-map utility; "
+                          "sd: shortest distance; em: belief propagation (not written yet)")
+    d_sd_m: float = Field(25.0, gt=0, description="paper: shortest-distance action this far "
+                          "along the A* path")
+    n_sd: int = Field(1, ge=1, description="paper: N_sd = 1 (more: at 2 d_sd, 3 d_sd, ...)")
+    n_pr: int = Field(5, ge=0, description="paper: N_pr = 5 place-revisiting actions")
+    r_pr_m: float = Field(15.0, gt=0, description="paper: revisiting radius r_pr")
+    d_pr_m: float = Field(10.0, ge=0, description="minimum separation of place-revisiting "
+                          "actions (the paper names it d_pr, gives no value)")
+    alpha_per_m: float = Field(3.0, ge=0, description="paper: alpha = 3, distance weight of the "
+                               "utility, per metre")
+    clusters: int = Field(20, ge=1, description="k of the k-means over occupied cells (the "
+                          "paper gives no value)")
+    cluster_cell_m: float = Field(2.0, gt=0, description="occupied cells pooled to this size "
+                                  "before k-means")
+    circle_samples: int = Field(36, ge=1, description="candidate poses per revisiting circle")
+    revisit_exclusion_m: float = Field(15.0, ge=0, description="no place-revisiting action "
+                                       "within this of the vehicle or of a place already "
+                                       "revisited (each place is revisited once)")
+    roadmap_milestones: int = Field(2000, ge=10, description="PRM milestones, sampled once per "
+                                    "mission")
+    roadmap_neighbors: int = Field(10, ge=1, description="PRM: nearest neighbours tried per "
+                                   "milestone")
+    roadmap_star: bool = Field(False, description="PRM* instead of PRM")
+    clearance_m: float = Field(3.0, ge=0, description="keep this far from occupied cells")
+    occupied_percent: int = Field(85, ge=0, le=100, description="an occupancy cell at least this "
+                                  "likely occupied is an obstacle: 85 % takes two returns more "
+                                  "than misses, because CFAR's false alarms (1e-3 of ~19 000 "
+                                  "cells) put single returns all over the open water")
+    edge_step_m: float = Field(0.5, gt=0, description="edges are checked every this far")
+    utility_step_m: float = Field(0.5, gt=0, description="paths are sampled every this far to "
+                                  "find the virtual-map cells they cross")
+    connect_neighbors: int = Field(8, ge=1, description="roadmap nodes tried when connecting a "
+                                   "position (vehicle, action, goal) to the roadmap")
+    waypoint_tolerance_m: float = Field(3.0, gt=0, description="replan when the estimate is this "
+                                        "close to the current action's waypoint")
+    max_replans: int = Field(500, ge=1, description="a mission that needs more fails")
 
 
 class MissionConfig(_Section):
     world: str = Field("marina", description="built-in world name or a world .toml file")
-    route: str = Field("explore", description="'explore' or 'goal1' / 'goal2' / 'goal3'")
+    route: str = Field("explore", description="'explore', 'goal1' / 'goal2' / 'goal3' (a "
+                       "straight line), or 'planner' (follow planner/path to the goal)")
+    goal: int = Field(0, ge=0, le=3, description="the world's goal 1, 2 or 3 a planned mission "
+                      "heads for; 0: none")
+    prior: Path | None = Field(None, description="the prior exploration recording a mission "
+                               "starts SLAM and the virtual map from")
 
 
 class VmnavConfig(BaseSettings):
@@ -282,6 +333,7 @@ class VmnavConfig(BaseSettings):
     control: ControlConfig = ControlConfig()
     slam: SlamConfig = SlamConfig()
     mapper: MapperConfig = MapperConfig()
+    planner: PlannerConfig = PlannerConfig()
     mission: MissionConfig = MissionConfig()
 
     def with_overrides(self, **sections: dict[str, Any]) -> VmnavConfig:

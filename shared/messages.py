@@ -445,16 +445,22 @@ class Candidates(JsonMessage):
     replan: int
     strategy: str
     candidates: tuple[Candidate, ...]
+    chosen: int = 0  # index of the candidate the strategy chose
 
 
 class PlannedPath(JsonMessage):
-    """The chosen path of one replan, in `map`."""
+    """The chosen path of one replan, in `map`: what the vehicle follows, up to the action's
+    waypoint. `final`: the waypoint is the goal. Kind "none" with a `reason`: the planner cannot
+    go on, and the mission fails."""
 
     SCHEMA_NAME: ClassVar[str] = "vmnav.PlannedPath"
     replan: int
-    kind: Literal["sd", "pr", "route"]
+    kind: Literal["sd", "pr", "route", "none"]
     waypoint: tuple[float, float]
     path: tuple[tuple[float, float], ...]
+    final: bool = False
+    reason: str = ""
+    trigger: str = ""  # why this replan: "start", "waypoint" (reached) or "blocked" (new obstacle)
 
 
 class MissionStatus(JsonMessage):
@@ -465,6 +471,7 @@ class MissionStatus(JsonMessage):
     distance_m: float
     distance_to_goal_m: float
     reason: str = ""
+    uncertainty: float = -1.0  # det(Sigma_x)^(1/3) of the estimate steered on; -1: none
 
     @property
     def terminal(self) -> bool:

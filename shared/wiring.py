@@ -42,6 +42,7 @@ SERVICES: dict[str, ServiceSpec] = {
         ServiceSpec("control", "vmnav.services.control.service:make"),
         ServiceSpec("slam", "vmnav.services.slam.service:make"),
         ServiceSpec("mapper", "vmnav.services.mapper.service:make"),
+        ServiceSpec("planner", "vmnav.services.planner.service:make"),
     )
 }
 
@@ -52,6 +53,8 @@ GRAPHS: dict[str, tuple[str, ...]] = {
     "drive": ("sim", "control", "recorder"),
     # the prior exploration: the route driven on SLAM's pose (`vmnav explore`)
     "explore": ("sim", "slam", "control", "recorder"),
+    # a mission: SLAM and the virtual map from a prior, the planner steering (`vmnav mission`)
+    "mission": ("sim", "slam", "mapper", "planner", "control", "recorder"),
     # six services for `vmnav bench bus`
     "bench": ("toy-plant", "toy-controller", "toy-load-1", "toy-load-2", "toy-load-3", "recorder"),
 }

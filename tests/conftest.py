@@ -17,10 +17,11 @@ from vmnav.shared.wiring import graph
 VMNAV = [sys.executable, "-m", "vmnav.cli"]
 
 
-def run_cli(*args: str, timeout: float = 120, check: bool = False) -> subprocess.CompletedProcess:
+def run_cli(*args: str, timeout: float = 120, check: bool = False,
+            cwd: Path | None = None) -> subprocess.CompletedProcess:
     env = dict(os.environ, COLUMNS="200")
     proc = subprocess.run([*VMNAV, *args], capture_output=True, text=True, timeout=timeout,
-                          env=env)
+                          env=env, cwd=cwd)
     if check and proc.returncode != 0:
         raise AssertionError(f"vmnav {' '.join(args)} failed:\n{proc.stdout}\n{proc.stderr}")
     return proc

@@ -139,6 +139,14 @@ def test_compose_file_is_valid():
     assert proc.returncode == 0, proc.stderr
     assert set(proc.stdout.split()) == {"zenoh", "launcher", "toy-plant", "toy-controller",
                                         "recorder"}
+    proc = subprocess.run([binary, "-f", str(REPO / "compose.yaml"), "--profile", "mission",
+                           "config", "--services"], capture_output=True, text=True, timeout=60)
+    assert proc.returncode == 0, proc.stderr
+    # a mission: one container per service of the mission graph, plus the router and launcher
+    from vmnav.shared.wiring import graph
+
+    assert set(graph("mission")) <= set(proc.stdout.split())
+    assert {"zenoh", "mission-launcher"} <= set(proc.stdout.split())
 
 
 def test_ctrl_c_on_the_launcher_stops_the_run_and_finishes_the_recording(tmp_path):

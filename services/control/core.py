@@ -39,6 +39,10 @@ class Supervisor:
         if collided and self.state not in ("reached", "failed"):
             self.state, self.reason = "failed", f"collided with a structure at ({x:.1f}, {y:.1f})"
 
+    def on_planner_failed(self, reason: str) -> None:
+        if self.state not in ("reached", "failed"):
+            self.state, self.reason = "failed", f"planner: {reason}"
+
     def on_guidance(self, done: bool, path_end: np.ndarray, estimate: np.ndarray) -> None:
         if self.state in ("reached", "failed"):
             return
@@ -47,11 +51,14 @@ class Supervisor:
         if done and at_goal and float(np.hypot(*(path_end - self.goal))) <= self.tolerance:
             self.state = "reached"
 
-    def status(self, estimate: np.ndarray | None) -> MissionStatus:
+    def status(self, estimate: np.ndarray | None,
+               covariance: np.ndarray | None = None) -> MissionStatus:
         to_goal = float(np.hypot(*(estimate - self.goal))) if estimate is not None else math.nan
+        uncertainty = float(np.cbrt(max(np.linalg.det(covariance), 0.0))) \
+            if covariance is not None else -1.0
         return MissionStatus(state=self.state, distance_m=self.distance_m,
                              distance_to_goal_m=to_goal if not math.isnan(to_goal) else -1.0,
-                             reason=self.reason)
+                             reason=self.reason, uncertainty=uncertainty)
 
 
 class Control:
@@ -66,6 +73,7 @@ class Control:
         self.guidance.set_path(route)
         self.tick_s = tick_s
         self.pose: np.ndarray | None = None  # x, y, yaw
+        self.covariance: np.ndarray | None = None  # of the pose, when the source has one
         self.uv = np.zeros(2)
         self.yaw_rate = 0.0
         self.started = False
@@ -74,6 +82,8 @@ class Control:
         msg = env.decode()
         if env.topic == self.pose_source:
             self.pose = np.array([msg.x_m, msg.y_m, msg.yaw_rad])
+            if hasattr(msg, "covariance"):
+                self.covariance = np.reshape(msg.covariance, (3, 3))
         if env.topic == topics.SIM_TRUTH:
             self.supervisor.on_truth(msg.x_m, msg.y_m, msg.collided)
         elif env.topic == topics.DVL:
@@ -81,7 +91,10 @@ class Control:
         elif env.topic == topics.IMU:
             self.yaw_rate = msg.yaw_rate_radps
         elif env.topic == topics.PATH:
-            self.guidance.set_path(np.array(msg.path))
+            if msg.kind == "none":
+                self.supervisor.on_planner_failed(msg.reason)
+            else:
+                self.guidance.set_path(np.array(msg.path))
 
     def step(self, t_ns: int, inbox: Sequence[Envelope]) -> list[Envelope]:
         for env in inbox:
@@ -108,7 +121,7 @@ class Control:
             Envelope.wrap(topics.THRUST, t_ns, Thrust(surge_n=tau[0], sway_n=tau[1],
                                                       yaw_nm=tau[2])),
             Envelope.wrap(topics.STATUS, t_ns, self.supervisor.status(
-                None if self.pose is None else self.pose[:2])),
+                None if self.pose is None else self.pose[:2], self.covariance)),
         ]
         return out
 

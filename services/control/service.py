@@ -15,14 +15,19 @@ from vmnav.shared.world import World, load_world
 
 
 def route_of(world: World, mission: MissionConfig) -> np.ndarray:
-    """'explore': the world's exploration route; 'goalN': straight from the start to goal N."""
+    """'explore': the world's exploration route; 'goalN': straight from the start to goal N;
+    'planner': stay at the start until planner/path says where to go (to mission.goal)."""
     start = (world.start.x_m, world.start.y_m)
+    if mission.route == "planner":
+        if mission.goal not in (1, 2, 3):
+            raise ConfigError("mission.route 'planner' needs mission.goal 1, 2 or 3")
+        return np.array([start], dtype=float)
     if mission.route == "explore":
         return np.array(world.explore, dtype=float)
     if mission.route in ("goal1", "goal2", "goal3"):
         return np.array([start, world.goal(int(mission.route[-1]))], dtype=float)
     raise ConfigError(
-        f"mission.route {mission.route!r}: use 'explore', 'goal1', 'goal2' or 'goal3'"
+        f"mission.route {mission.route!r}: use 'explore', 'goal1', 'goal2', 'goal3' or 'planner'"
     )
 
 
@@ -42,6 +47,8 @@ def make(name: str, ctx: RunContext) -> Control:
         tau_max=np.array([v.max_surge_n, v.max_sway_n, v.max_yaw_nm]),
         integral_limit=c.integral_limit,
     )
-    supervisor = Supervisor(tuple(route[-1]), world.goal_tolerance_m)
+    goal = world.goal(ctx.config.mission.goal) if ctx.config.mission.route == "planner" \
+        else tuple(route[-1])
+    supervisor = Supervisor(tuple(goal), world.goal_tolerance_m)
     return Control(name, c.pose_source, route, guidance, pid, supervisor,
                    tick_seconds(ctx.config.run.tick_ns))

@@ -12,7 +12,8 @@ at range r and bearing b from a keyframe at heading th is observed with
 
 The first part is correlated with every other observation made from the same trajectory, the
 second independent: the first observation of a cell replaces the prior, later ones are fused by
-split covariance intersection (`sci.py`). Cell classes come from the 0.2 m occupancy grid by
+split covariance intersection (`sci.py`); a cell that ends up less certain than the prior keeps
+the prior (`cap_at_prior`). Cell classes come from the 0.2 m occupancy grid by
 max-pooling.
 """
 
@@ -42,6 +43,7 @@ class VirtualMapParams:
     free_percent: int
     beam_step_rad: float
     ray_step_m: float
+    cap_at_prior: bool = True
 
 
 def classify(occupancy: OccupancyGrid, resolution_m: float, occupied_percent: int,
@@ -138,6 +140,11 @@ def build(graph: PoseGraph, occupancy: OccupancyGrid, p: VirtualMapParams,
                                                   i_new[~first])
         observed[cells] = True
     total = dep + ind
+    if p.cap_at_prior:
+        # never less certain than knowing nothing: a cell seen only from badly localised
+        # keyframes keeps the prior
+        worse = total[:, 0] * total[:, 2] - total[:, 1] ** 2 > prior[0] * prior[2]
+        total[worse] = prior
     return VirtualMap(stamp_ns, (float(origin[0]), float(origin[1])), p.resolution_m,
                       total[:, 0].reshape(rows, cols), total[:, 1].reshape(rows, cols),
                       total[:, 2].reshape(rows, cols), classes.astype(np.int8))

@@ -5,7 +5,8 @@ outputs: map/virtual, mapper/timing (build wall time)
 
 By default the map is built once, from the first graph and occupancy map it receives (the paper
 builds the virtual map once at the start of a planning run); with `rebuild_on_graph` it is built
-again whenever a newer graph arrives.
+again whenever a newer graph arrives. In a mission the first graph and map are the prior
+exploration's (`prior`), and the map is built at the first step.
 """
 
 from __future__ import annotations
@@ -22,11 +23,12 @@ from vmnav.shared.messages import OccupancyGrid, PoseGraph, Timing
 class Mapper:
     inputs = (topics.SLAM_GRAPH, topics.SLAM_OCCUPANCY)
 
-    def __init__(self, name: str, params: VirtualMapParams, rebuild_on_graph: bool) -> None:
+    def __init__(self, name: str, params: VirtualMapParams, rebuild_on_graph: bool,
+                 prior: tuple[PoseGraph, OccupancyGrid] | None = None) -> None:
         self.name, self.params, self.rebuild = name, params, rebuild_on_graph
         self.outputs = (topics.VIRTUAL_MAP, topics.timing(name))
-        self.graph: PoseGraph | None = None
-        self.occupancy: OccupancyGrid | None = None
+        self.graph: PoseGraph | None = prior[0] if prior else None
+        self.occupancy: OccupancyGrid | None = prior[1] if prior else None
         self.built = False
 
     def step(self, t_ns: int, inbox: Sequence[Envelope]) -> list[Envelope]:

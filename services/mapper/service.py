@@ -8,6 +8,7 @@ import math
 from vmnav.services.mapper.builder import VirtualMapParams
 from vmnav.services.mapper.core import Mapper
 from vmnav.shared.config import VmnavConfig
+from vmnav.shared.prior import load_prior
 from vmnav.shared.wiring import RunContext
 
 
@@ -19,8 +20,13 @@ def params_of(config: VmnavConfig) -> VirtualMapParams:
         aperture_max_rad=math.radians(sonar.aperture_max_deg),
         sigma_bearing_rad=sonar.sigma_bearing_rad, sigma_range_m=sonar.sigma_range_m,
         occupied_percent=m.occupied_percent, free_percent=m.free_percent,
-        beam_step_rad=math.radians(m.beam_step_deg), ray_step_m=m.ray_step_m)
+        beam_step_rad=math.radians(m.beam_step_deg), ray_step_m=m.ray_step_m,
+        cap_at_prior=m.cap_at_prior)
 
 
 def make(name: str, ctx: RunContext) -> Mapper:
-    return Mapper(name, params_of(ctx.config), ctx.config.mapper.rebuild_on_graph)
+    prior = None
+    if ctx.config.mission.prior is not None:
+        loaded = load_prior(ctx.config.mission.prior)
+        prior = (loaded.graph, loaded.occupancy)
+    return Mapper(name, params_of(ctx.config), ctx.config.mapper.rebuild_on_graph, prior)

@@ -13,6 +13,11 @@ Per keyframe (every `keyframe_distance_m` or `keyframe_angle_deg` of dead-reckon
   4. loop-closure candidates: keyframes within the search radius, matched by sampled search and
      ICP, kept when they overlap enough, accepted by PCM;
   5. the occupancy submap of the keyframe, the whole map rebuilt when a loop closes.
+
+From a prior (`load_prior`, a mission): the prior's keyframes, scans and factors come first (the
+paper's initial factor graph f^0), its occupancy map lies under the mission's submaps, the first
+mission keyframe is tied to the known launch pose with the prior noise, and loop closures search
+the prior's keyframes as well as the mission's own.
 """
 
 from __future__ import annotations
@@ -79,6 +84,24 @@ class Slam:
         self.icp_accepted = 0
         self.marginals: dict[int, np.ndarray] = {}
         self._odo_cov = np.diag(np.square(cfg.odometry_sigmas))
+        self.first_key = 0  # keyframes before it come from the prior
+
+    def load_prior(self, graph: PoseGraph, scans: dict[int, KeyframeScan]) -> None:
+        """Start from a prior exploration's graph and keyframe scans."""
+        if self.keyframes:
+            raise RuntimeError("a prior goes in before the first keyframe")
+        for key, stamp, pose in zip(graph.keys, graph.stamps_ns, graph.poses, strict=True):
+            scan = scans.get(key)
+            points = (np.asarray(scan.points_xy, dtype=float) if scan is not None
+                      else np.zeros((0, 2)))
+            empty = np.zeros((0, 2))
+            self.keyframes.append(Keyframe(key, stamp, gtsam.Pose2(*pose), points, empty, empty))
+            self.backend.add_keyframe(key, gtsam.Pose2(*pose))
+        for f in graph.factors:
+            self.backend.add(f)
+        self.backend.update()
+        self.first_key = len(self.keyframes)
+        self.marginals = {k.key: self.backend.marginal(k.key) for k in self.keyframes}
 
     # -- inputs
 
@@ -96,7 +119,7 @@ class Slam:
                                      Timing(name="keyframe", wall_s=time.perf_counter() - wall0)))
 
     def _keyframe_due(self, dr: gtsam.Pose2) -> bool:
-        if not self.keyframes:
+        if len(self.keyframes) == self.first_key:
             return True
         delta = self.keyframes[-1].dr.between(dr)
         return (math.hypot(delta.x(), delta.y()) >= self.cfg.keyframe_distance_m
@@ -130,9 +153,9 @@ class Slam:
         points, free, hits = self._gather(dr)
         kf = Keyframe(key, stamp_ns, dr, points, free, hits)
         self.keyframes.append(kf)
-        if key == 0:
-            self.backend.add_keyframe(0, dr)
-            self.backend.add(Factor(kind="prior", keys=(0,), measurement=_pose(dr),
+        if key == self.first_key:
+            self.backend.add_keyframe(key, dr)
+            self.backend.add(Factor(kind="prior", keys=(key,), measurement=_pose(dr),
                                     covariance=_cov9(np.diag(np.square(cfg.prior_sigmas)))))
         else:
             prev = self.keyframes[key - 1]
@@ -157,7 +180,7 @@ class Slam:
     def _sequential_match(self, key: int, odometry: gtsam.Pose2) -> None:
         cfg = self.cfg
         source = self.keyframes[key].points
-        first = max(0, key - cfg.sequential_keyframes)
+        first = max(self.first_key, key - cfg.sequential_keyframes)
         target = self._submap(range(first, key), self.backend.pose(key - 1))
         if len(source) < cfg.icp_min_points or len(target) < cfg.icp_min_points:
             return
@@ -194,8 +217,10 @@ class Slam:
         cfg = self.cfg
         old = self.backend.pose(j)
         span = cfg.loop_submap_keyframes
-        target = self._submap(range(max(0, j - span), min(key - cfg.loop_min_separation + 1,
-                                                          j + span + 1)), old)
+        # the target submap stays within j's own run (prior or mission)
+        lo, hi = (0, self.first_key) if j < self.first_key else (self.first_key, key)
+        target = self._submap(range(max(lo, j - span), min(hi, key - cfg.loop_min_separation + 1,
+                                                           j + span + 1)), old)
         if len(target) < cfg.loop_min_points:
             return None
         guess = _pose(old.between(self.backend.pose(key)))
@@ -272,7 +297,7 @@ class Slam:
         out.append(Envelope.wrap(topics.SLAM_OCCUPANCY, stamp, self.occupancy.message(stamp)))
 
     def _pose_estimate(self) -> PoseEstimate | None:
-        if not self.keyframes:
+        if len(self.keyframes) == self.first_key:
             return None
         last = self.keyframes[-1]
         kf_pose = self.backend.pose(last.key)

@@ -27,6 +27,31 @@ class DeformableOccupancy:
         self.log_odds = np.zeros(self.shape, np.float32)
         self.seen = np.zeros(self.shape, bool)
         self.submaps: dict[int, tuple[np.ndarray, np.ndarray]] = {}
+        # a fixed layer under the submaps: a prior exploration's map, which a mission does not
+        # deform (the prior's keyframes carry no submaps of their own)
+        self.base_log_odds = np.zeros(self.shape, np.float32)
+        self.base_seen = np.zeros(self.shape, bool)
+
+    def set_base(self, grid: OccupancyGrid) -> None:
+        """Lay a recorded occupancy grid (percent, -1 unknown) under the submaps."""
+        occ = np.asarray(grid.occupancy)
+        if abs(grid.resolution_m - self.res) > 1e-9:
+            raise ValueError(f"prior occupancy resolution {grid.resolution_m} m differs from "
+                             f"{self.res} m")
+        off = np.rint((np.asarray(grid.origin_xy) - self.origin) / self.res).astype(int)
+        c0, r0 = int(off[0]), int(off[1])
+        rows = slice(max(r0, 0), min(r0 + occ.shape[0], self.shape[0]))
+        cols = slice(max(c0, 0), min(c0 + occ.shape[1], self.shape[1]))
+        part = occ[rows.start - r0: rows.stop - r0, cols.start - c0: cols.stop - c0]
+        seen = part >= 0
+        p = np.clip(part.astype(np.float32) / 100.0, 0.01, 0.99)
+        lo = np.where(seen, np.log(p / (1.0 - p)), 0.0).astype(np.float32)
+        self.base_log_odds[:] = 0.0
+        self.base_seen[:] = False
+        self.base_log_odds[rows, cols] = lo
+        self.base_seen[rows, cols] = seen
+        self.log_odds += self.base_log_odds
+        self.seen |= self.base_seen
 
     def _cells(self, pose: tuple[float, float, float], local: np.ndarray) -> np.ndarray:
         c, s = math.cos(pose[2]), math.sin(pose[2])
@@ -65,8 +90,8 @@ class DeformableOccupancy:
 
     def rebuild(self, poses: dict[int, tuple[float, float, float]]) -> None:
         """Place every submap again at its keyframe's current pose."""
-        self.log_odds[:] = 0.0
-        self.seen[:] = False
+        self.log_odds[:] = self.base_log_odds
+        self.seen[:] = self.base_seen
         for key in sorted(self.submaps):
             self._place(poses[key], *self.submaps[key])
 

@@ -6,6 +6,7 @@ from __future__ import annotations
 from vmnav.services.slam.core import Slam
 from vmnav.services.slam.ekf import DeadReckoning
 from vmnav.services.slam.occupancy import DeformableOccupancy
+from vmnav.shared.prior import load_prior
 from vmnav.shared.wiring import RunContext
 from vmnav.shared.world import load_world
 
@@ -20,4 +21,9 @@ def make(name: str, ctx: RunContext) -> Slam:
     x0, y0, x1, y1 = world.bounds_m
     occupancy = DeformableOccupancy((x0 - m, y0 - m, x1 + m, y1 + m), cfg.occupancy_resolution_m,
                                     cfg.occupancy_hit, cfg.occupancy_miss, cfg.occupancy_clamp)
-    return Slam(name, cfg, dr, occupancy)
+    slam = Slam(name, cfg, dr, occupancy)
+    if ctx.config.mission.prior is not None:
+        prior = load_prior(ctx.config.mission.prior)
+        slam.load_prior(prior.graph, prior.scans)
+        occupancy.set_base(prior.occupancy)
+    return slam

@@ -1,0 +1,282 @@
+"""The planner service: receding-horizon planning under uncertainty (paper Sec. IV-B, IV-C).
+
+inputs:  slam/pose, slam/occupancy, map/virtual, mission/goal
+outputs: planner/candidates, planner/path (per replan), planner/timing
+
+Once it holds a goal, a pose, an occupancy map (and, for `vm`, the virtual map), it grows the
+roadmap (once per mission), then replans:
+
+  1. A* from the estimated position to the goal: the shortest path;
+  2. actions: N_sd shortest-distance targets along it, N_pr place-revisiting targets (Alg. 1);
+  3. candidate paths: A* from the position through each action's target to the goal;
+  4. the strategy scores every candidate over the whole path and picks the best;
+  5. the vehicle follows the chosen path to its target (`planner/path`), and the planner replans
+     when the estimate comes within `waypoint_tolerance_m` of it, or when a new occupancy map
+     blocks the path ahead; the last path ends at the goal.
+
+Nothing here reads a clock except for `planner/timing`; the roadmap and the k-means are seeded.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from collections.abc import Sequence
+from dataclasses import dataclass
+
+import numpy as np
+
+from vmnav.services.planner import actions as act
+from vmnav.services.planner.roadmap import ClearanceMap, Roadmap, build_prm, polyline_samples
+from vmnav.services.planner.strategies import Strategy, choose
+from vmnav.services.planner.utility import CostMap
+from vmnav.shared import topics
+from vmnav.shared.bus import Envelope
+from vmnav.shared.config import PlannerConfig
+from vmnav.shared.messages import (
+    Candidate,
+    Candidates,
+    Goal,
+    OccupancyGrid,
+    PlannedPath,
+    PoseEstimate,
+    Timing,
+)
+
+
+class PlanningError(Exception):
+    """A replan cannot go on: the reason ends the mission."""
+
+
+@dataclass
+class Current:
+    waypoint: np.ndarray
+    path: np.ndarray  # what the vehicle follows: from the replan's position to the waypoint
+    final: bool  # the waypoint is the goal
+
+
+def _xy(p: np.ndarray) -> str:
+    return f"({p[0]:.1f}, {p[1]:.1f})"
+
+
+def occupied_points(clearance: ClearanceMap, cell_m: float) -> np.ndarray:
+    """Centres of `cell_m` cells holding at least one occupied occupancy cell."""
+    i, j = np.nonzero(clearance.obstacle)
+    if len(i) == 0:
+        return np.zeros((0, 2))
+    xy = clearance.origin + (np.column_stack([j, i]) + 0.5) * clearance.res
+    cells = np.unique(np.floor(xy / cell_m).astype(np.int64), axis=0)
+    return (cells + 0.5) * cell_m
+
+
+class Planner:
+    inputs = (topics.SLAM_POSE, topics.SLAM_OCCUPANCY, topics.VIRTUAL_MAP, topics.GOAL)
+
+    def __init__(self, name: str, cfg: PlannerConfig, strategy: Strategy,
+                 bounds_m: tuple[float, float, float, float], seed: int) -> None:
+        self.name, self.cfg, self.strategy = name, cfg, strategy
+        self.bounds, self.seed = bounds_m, seed
+        self.outputs = (topics.CANDIDATES, topics.PATH, topics.timing(name))
+        self.goal: Goal | None = None
+        self.pose: PoseEstimate | None = None
+        self.occupancy: OccupancyGrid | None = None
+        self.costmap: CostMap | None = None
+        self.roadmap: Roadmap | None = None
+        self.clearance: ClearanceMap | None = None
+        self.current: Current | None = None
+        self.visited: list[np.ndarray] = []
+        self.replans = 0
+        self.finished = False
+        self._fresh_map = False
+
+    # -- the step
+
+    def step(self, t_ns: int, inbox: Sequence[Envelope]) -> list[Envelope]:
+        for env in inbox:
+            if env.topic == topics.SLAM_POSE:
+                self.pose = env.decode()
+            elif env.topic == topics.SLAM_OCCUPANCY:
+                self.occupancy, self._fresh_map = env.decode(), True
+            elif env.topic == topics.VIRTUAL_MAP:
+                self.costmap = CostMap(env.decode())
+            elif env.topic == topics.GOAL:
+                self.goal = env.decode()
+        if self.finished or self.goal is None or self.pose is None or self.occupancy is None:
+            return []
+        if self.strategy.needs_virtual_map and self.costmap is None:
+            return []
+        out: list[Envelope] = []
+        try:
+            blocked = self._update_map(t_ns, out)
+            trigger = self._replan_due(blocked)
+            if trigger:
+                self._replan(t_ns, trigger, out)
+        except PlanningError as exc:
+            self.finished = True
+            out.append(Envelope.wrap(topics.PATH, t_ns, PlannedPath(
+                replan=self.replans, kind="none", waypoint=(0.0, 0.0), path=(), reason=str(exc))))
+        return out
+
+    def _timing(self, t_ns: int, name: str, wall_s: float, out: list[Envelope]) -> None:
+        out.append(Envelope.wrap(topics.timing(self.name), t_ns, Timing(name=name, wall_s=wall_s)))
+
+    # -- the map and the roadmap
+
+    def _update_map(self, t_ns: int, out: list[Envelope]) -> bool:
+        """Take a new occupancy map; True when it blocks the path ahead."""
+        if not self._fresh_map:
+            return False
+        self._fresh_map = False
+        cfg = self.cfg
+        assert self.occupancy is not None and self.goal is not None
+        self.clearance = ClearanceMap(self.occupancy, cfg.occupied_percent, cfg.clearance_m,
+                                      self.bounds)
+        if self.roadmap is None:
+            self._check_ends()
+            wall0 = time.perf_counter()
+            xy, edges = build_prm(self.clearance, cfg.roadmap_milestones, cfg.roadmap_neighbors,
+                                  self.seed, cfg.edge_step_m, cfg.roadmap_star)
+            self.roadmap = Roadmap(xy, edges, cfg.edge_step_m, cfg.connect_neighbors)
+            self._timing(t_ns, "roadmap", time.perf_counter() - wall0, out)
+        self.roadmap.update(self.clearance)
+        return self._path_blocked()
+
+    def _check_ends(self) -> None:
+        assert self.goal is not None and self.pose is not None and self.clearance is not None
+        goal = np.array([self.goal.x_m, self.goal.y_m])
+        x0, y0, x1, y1 = self.bounds
+        if not (x0 <= goal[0] <= x1 and y0 <= goal[1] <= y1):
+            raise PlanningError(f"the goal {_xy(goal)} is outside the map "
+                                f"({x0:g}..{x1:g} m by {y0:g}..{y1:g} m)")
+        if not self.clearance.free(goal[None])[0]:
+            raise PlanningError(f"the goal {_xy(goal)} lies inside an obstacle of the occupancy "
+                                f"map or within the {self.cfg.clearance_m:g} m clearance of one")
+        here = np.array([self.pose.x_m, self.pose.y_m])
+        if not self.clearance.free(here[None], clearance=False)[0]:
+            raise PlanningError(f"the vehicle's estimated position {_xy(here)} lies outside the "
+                                "map or inside an obstacle of the occupancy map")
+
+    def _path_blocked(self) -> bool:
+        """Is the followed path, from the vehicle on, blocked by the current map?"""
+        if self.current is None or self.clearance is None or self.pose is None:
+            return False
+        pts = polyline_samples(self.current.path, self.cfg.edge_step_m)
+        here = np.array([self.pose.x_m, self.pose.y_m])
+        d = np.hypot(*(pts - here).T)
+        ahead = pts[int(np.argmin(d)):]
+        # the vehicle's own surroundings may be within the clearance of a wall it just saw
+        ahead = ahead[np.hypot(*(ahead - here).T) > self.cfg.clearance_m + 1.0]
+        return bool(len(ahead)) and not bool(self.clearance.free(ahead).all())
+
+    # -- replanning
+
+    def _replan_due(self, blocked: bool) -> str:
+        """Why to replan now ("start", "blocked", "waypoint"), or "" not to."""
+        assert self.pose is not None and self.goal is not None
+        here = np.array([self.pose.x_m, self.pose.y_m])
+        if self.current is None:
+            return "start"
+        if blocked:
+            return "blocked"
+        if self.current.final:
+            return ""
+        near = float(np.hypot(*(here - self.current.waypoint))) <= self.cfg.waypoint_tolerance_m
+        return "waypoint" if near else ""
+
+    def _replan(self, t_ns: int, trigger: str, out: list[Envelope]) -> None:
+        cfg = self.cfg
+        assert self.pose is not None and self.goal is not None and self.roadmap is not None
+        assert self.clearance is not None
+        if self.replans >= cfg.max_replans:
+            raise PlanningError(f"no arrival after {cfg.max_replans} replans "
+                                "(planner.max_replans)")
+        here = np.array([self.pose.x_m, self.pose.y_m])
+        goal = np.array([self.goal.x_m, self.goal.y_m])
+        wall0 = time.perf_counter()
+        astar_s = 0.0
+        t0 = time.perf_counter()
+        sd = self.roadmap.shortest(here, goal, p_clearance=False)
+        astar_s += time.perf_counter() - t0
+        if sd is None:
+            raise PlanningError(
+                f"no path from {_xy(here)} to the goal {_xy(goal)} through the roadmap "
+                f"({len(self.roadmap.xy)} milestones, {cfg.clearance_m:g} m clearance)")
+        options: list[tuple[act.Action, np.ndarray, np.ndarray, bool]] = []
+        for a in act.shortest_distance_actions(sd.points, cfg.d_sd_m, cfg.n_sd):
+            along = self._along(sd.points, np.array(a.xy))
+            final = along >= sd.length_m - 1e-9
+            options.append((a, sd.points, act.cut_at(sd.points, along), final))
+        t1 = time.perf_counter()
+        revisits = self._place_revisiting(here, sd.points)
+        actions_s = time.perf_counter() - t1
+        for a in revisits:
+            t0 = time.perf_counter()
+            w = np.array(a.xy)
+            first = self.roadmap.shortest(here, w, p_clearance=False)
+            rest = self.roadmap.shortest(w, goal) if first is not None else None
+            astar_s += time.perf_counter() - t0
+            if first is None or rest is None:
+                continue
+            options.append((a, np.vstack([first.points, rest.points[1:]]), first.points, False))
+        t2 = time.perf_counter()
+        scored = self.strategy.score([o[1] for o in options], self.costmap)
+        utility_s = time.perf_counter() - t2
+        best = choose(scored)
+        action, full, followed, final = options[best]
+        self.current = Current(np.array(action.xy), followed, final)
+        if action.kind == "pr":
+            self.visited.append(np.array(action.xy))
+        self.replans += 1
+        cands = tuple(
+            Candidate(kind=a.kind, waypoint=a.xy, heading_rad=a.heading_rad,
+                      path=tuple(map(tuple, np.round(p, 4).tolist())),
+                      uncertainty=s.terms.uncertainty, length_m=s.terms.length_m,
+                      utility=s.utility)
+            for (a, p, _, _), s in zip(options, scored, strict=True))
+        out.append(Envelope.wrap(topics.CANDIDATES, t_ns, Candidates(
+            replan=self.replans, strategy=self.strategy.name, candidates=cands, chosen=best)))
+        out.append(Envelope.wrap(topics.PATH, t_ns, PlannedPath(
+            replan=self.replans, kind=action.kind, waypoint=action.xy,
+            path=tuple(map(tuple, np.round(followed, 4).tolist())), final=final,
+            trigger=trigger)))
+        self._timing(t_ns, "utility", utility_s, out)
+        self._timing(t_ns, "astar", astar_s, out)
+        self._timing(t_ns, "actions", actions_s, out)
+        self._timing(t_ns, "replan", time.perf_counter() - wall0, out)
+
+    @staticmethod
+    def _along(path: np.ndarray, point: np.ndarray) -> float:
+        """Arc length of the polyline up to its point closest to `point`."""
+        seg = np.diff(path, axis=0)
+        lengths = np.hypot(seg[:, 0], seg[:, 1])
+        cum = np.concatenate([[0.0], np.cumsum(lengths)])
+        best, best_d = 0.0, math.inf
+        for i in range(len(seg)):
+            if lengths[i] == 0:
+                continue
+            f = float(np.clip(np.dot(point - path[i], seg[i]) / lengths[i] ** 2, 0.0, 1.0))
+            d = float(np.hypot(*(path[i] + f * seg[i] - point)))
+            if d < best_d - 1e-9:
+                best, best_d = cum[i] + f * lengths[i], d
+        return best
+
+    def _place_revisiting(self, here: np.ndarray, sd_path: np.ndarray) -> list[act.Action]:
+        cfg = self.cfg
+        assert self.clearance is not None and self.roadmap is not None
+        if cfg.n_pr == 0 or not self.strategy.uses_revisits:
+            return []
+        occupied = occupied_points(self.clearance, cfg.cluster_cell_m)
+        centres = act.cluster_centres(occupied, cfg.clusters, self.seed)
+        xy, heading = act.revisit_circles(centres, cfg.r_pr_m, cfg.circle_samples)
+        keep = self.clearance.free(xy)
+        for p in [here, *self.visited]:
+            keep &= np.hypot(*(xy - p).T) > cfg.revisit_exclusion_m
+        xy, heading = xy[keep], heading[keep]
+        # reachable: linked to the roadmap component the vehicle is on
+        components = self.roadmap.components
+        mine = {int(components[n]) for n in self.roadmap.links(here, False)}
+
+        def reachable(i: int) -> bool:
+            return bool(mine & {int(components[n]) for n in self.roadmap.links(xy[i])})
+
+        return act.place_revisiting(xy, heading, sd_path, cfg.n_pr, cfg.d_pr_m, reachable)

@@ -1,0 +1,230 @@
+"""The planner's roadmap: an OMPL PRM over the 2-D workspace, built once per mission, exported
+through `PlannerData` into a frozen graph that vmnav searches itself (`astar.Graph`).
+
+OMPL's PRM keeps growing its roadmap inside `solve()`, so vmnav never calls it: it grows the
+roadmap to a fixed number of milestones (`growRoadmapPtc` with a milestone-count termination
+condition, in the calling thread) from a seeded OMPL RNG, which makes the roadmap a function of
+the seed and the map alone. Edges are then checked against the current occupancy map every time
+it changes: an edge blocked by a newly observed obstacle drops out of the search graph (and comes
+back if a loop closure moves the obstacle off it).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+from scipy import ndimage, sparse
+from scipy.spatial import cKDTree
+
+from vmnav.services.planner.astar import Graph
+from vmnav.shared.messages import OccupancyGrid
+
+
+class ClearanceMap:
+    """Where the vehicle may be: inside the bounds, farther than the clearance from every cell of
+    the occupancy grid that is likely occupied. Cells never observed count as free."""
+
+    def __init__(self, occupancy: OccupancyGrid, occupied_percent: int, clearance_m: float,
+                 bounds_m: tuple[float, float, float, float]) -> None:
+        self.bounds = bounds_m
+        self.origin = np.asarray(occupancy.origin_xy, dtype=float)
+        self.res = float(occupancy.resolution_m)
+        grid = np.asarray(occupancy.occupancy)
+        self.obstacle = grid >= occupied_percent
+        if self.obstacle.any():
+            distance = ndimage.distance_transform_edt(~self.obstacle) * self.res
+            # a cell is blocked when any part of it may lie within the clearance
+            self.blocked = distance <= clearance_m + self.res * math.sqrt(0.5)
+        else:
+            self.blocked = np.zeros_like(self.obstacle)
+        self.shape = self.obstacle.shape
+        self._blocked_list = self.blocked.tolist()
+
+    def cells(self, xy: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(flat cell index or -1 outside the grid, inside-the-bounds mask) of points (N, 2)."""
+        xy = np.asarray(xy, dtype=float).reshape(-1, 2)
+        ij = np.floor((xy - self.origin) / self.res).astype(np.int64)
+        rows, cols = self.shape
+        inside = (ij[:, 1] >= 0) & (ij[:, 1] < rows) & (ij[:, 0] >= 0) & (ij[:, 0] < cols)
+        flat = np.where(inside, ij[:, 1] * cols + ij[:, 0], -1)
+        x0, y0, x1, y1 = self.bounds
+        in_bounds = (xy[:, 0] >= x0) & (xy[:, 0] <= x1) & (xy[:, 1] >= y0) & (xy[:, 1] <= y1)
+        return flat, in_bounds
+
+    def free(self, xy: np.ndarray, clearance: bool = True) -> np.ndarray:
+        """Per point: inside the bounds and clear of obstacles (by the clearance, or at all)."""
+        flat, in_bounds = self.cells(xy)
+        grid = (self.blocked if clearance else self.obstacle).reshape(-1)
+        hit = np.zeros(len(flat), dtype=bool)
+        hit[flat >= 0] = grid[flat[flat >= 0]]
+        return in_bounds & ~hit
+
+    def free_point(self, x: float, y: float) -> bool:
+        """`free` for one point, fast enough to be OMPL's state validity checker."""
+        x0, y0, x1, y1 = self.bounds
+        if not (x0 <= x <= x1 and y0 <= y <= y1):
+            return False
+        j = math.floor((x - self.origin[0]) / self.res)
+        i = math.floor((y - self.origin[1]) / self.res)
+        if 0 <= i < self.shape[0] and 0 <= j < self.shape[1]:
+            return not self._blocked_list[i][j]
+        return True
+
+    def segment_free(self, a: np.ndarray, b: np.ndarray, step_m: float,
+                     clearance: bool = True) -> bool:
+        return bool(self.free(samples(a, b, step_m), clearance).all())
+
+
+def samples(a: np.ndarray, b: np.ndarray, step_m: float) -> np.ndarray:
+    """Points from a to b (both included) no farther apart than step_m."""
+    a, b = np.asarray(a, dtype=float), np.asarray(b, dtype=float)
+    n = max(1, math.ceil(float(np.hypot(*(b - a))) / step_m))
+    f = np.linspace(0.0, 1.0, n + 1)[:, None]
+    return a + f * (b - a)
+
+
+def polyline_samples(path: np.ndarray, step_m: float) -> np.ndarray:
+    """Points along the polyline every `step_m` of arc length, plus its vertices."""
+    path = np.asarray(path, dtype=float).reshape(-1, 2)
+    if len(path) == 1:
+        return path
+    cum = np.concatenate([[0.0], np.cumsum(np.hypot(*np.diff(path, axis=0).T))])
+    s = np.union1d(np.arange(0.0, cum[-1], step_m), cum)
+    return np.column_stack([np.interp(s, cum, path[:, 0]), np.interp(s, cum, path[:, 1])])
+
+
+def build_prm(clearance: ClearanceMap, milestones: int, neighbors: int, seed: int,
+              edge_step_m: float, star: bool = False) -> tuple[np.ndarray, np.ndarray]:
+    """Grow an OMPL PRM (or PRM*) to `milestones` milestones; (node xy (N, 2), edges (E, 2))."""
+    from ompl import base as ob
+    from ompl import geometric as og
+    from ompl import util as ou
+
+    ou.setLogLevel(ou.LogLevel.LOG_NONE)  # re-seeding prints an error that does not apply here
+    ou.RNG.setSeed(int(seed) % (2**31 - 1) + 1)  # OMPL wants a positive seed
+    x0, y0, x1, y1 = clearance.bounds
+    space = ob.RealVectorStateSpace(2)
+    bounds = ob.RealVectorBounds(2)
+    bounds.setLow(0, x0)
+    bounds.setHigh(0, x1)
+    bounds.setLow(1, y0)
+    bounds.setHigh(1, y1)
+    space.setBounds(bounds)
+    si = ob.SpaceInformation(space)
+    si.setStateValidityChecker(lambda s: clearance.free_point(s[0], s[1]))
+    si.setStateValidityCheckingResolution(edge_step_m / math.hypot(x1 - x0, y1 - y0))
+    si.setup()
+    prm = og.PRM(si, star)
+    if not star:
+        prm.setMaxNearestNeighbors(neighbors)
+    prm.setProblemDefinition(ob.ProblemDefinition(si))
+    prm.setup()
+    prm.growRoadmapPtc(ob.PlannerTerminationCondition(lambda: prm.milestoneCount() >= milestones))
+    data = ob.PlannerData(si)
+    prm.getPlannerData(data)
+    n = data.numVertices()
+    xy = np.array([[data.getVertex(i).getState()[0], data.getVertex(i).getState()[1]]
+                   for i in range(n)], dtype=float).reshape(-1, 2)
+    edges = sorted({(min(i, j), max(i, j)) for i in range(n) for j in data.getEdges(i) if i != j})
+    ou.setLogLevel(ou.LogLevel.LOG_WARN)
+    return xy, np.array(edges, dtype=np.int64).reshape(-1, 2)
+
+
+@dataclass
+class Route:
+    """A path through the roadmap: its polyline (first and last points are the query's ends)."""
+
+    points: np.ndarray  # (N, 2)
+    length_m: float
+
+
+class Roadmap:
+    """The frozen PRM graph, its edges' validity on the current map, and path queries."""
+
+    def __init__(self, xy: np.ndarray, edges: np.ndarray, edge_step_m: float,
+                 connect_neighbors: int) -> None:
+        self.xy = np.asarray(xy, dtype=float)
+        self.edges = np.asarray(edges, dtype=np.int64).reshape(-1, 2)
+        self.step = edge_step_m
+        self.k = connect_neighbors
+        self.lengths = np.hypot(*(self.xy[self.edges[:, 1]] - self.xy[self.edges[:, 0]]).T)
+        self.tree = cKDTree(self.xy)
+        # every edge's check points, once: validity on a new map is one lookup per point
+        parts = [samples(self.xy[a], self.xy[b], edge_step_m) for a, b in self.edges]
+        self._edge_of = np.repeat(np.arange(len(parts)), [len(p) for p in parts]) \
+            if parts else np.zeros(0, np.int64)
+        self._points = np.vstack(parts) if parts else np.zeros((0, 2))
+        self.valid = np.ones(len(self.edges), dtype=bool)
+        self.node_valid = np.ones(len(self.xy), dtype=bool)
+        self.map: ClearanceMap | None = None
+        self._graph: Graph | None = None
+        self._components: np.ndarray | None = None
+
+    @property
+    def graph(self) -> Graph:
+        if self._graph is None:
+            self._graph, self._components = self._search_graph()
+        return self._graph
+
+    @property
+    def components(self) -> np.ndarray:
+        self.graph  # noqa: B018 - builds both
+        assert self._components is not None
+        return self._components
+
+    def update(self, clearance: ClearanceMap) -> int:
+        """Check every edge against a new map; return how many edges changed validity."""
+        self.map = clearance
+        ok = clearance.free(self._points)
+        blocked = np.bincount(self._edge_of[~ok], minlength=len(self.edges)) > 0
+        valid = ~blocked
+        self.node_valid = clearance.free(self.xy)
+        changed = int((valid != self.valid).sum())
+        if changed or self._graph is None:
+            self.valid = valid
+            self._graph = None
+        return changed
+
+    def _search_graph(self) -> tuple[Graph, np.ndarray]:
+        e = self.edges[self.valid]
+        w = self.lengths[self.valid]
+        n = len(self.xy)
+        m = sparse.coo_matrix((np.concatenate([w, w]), (np.concatenate([e[:, 0], e[:, 1]]),
+                                                       np.concatenate([e[:, 1], e[:, 0]]))),
+                              shape=(n, n)).tocsr()
+        m.sort_indices()
+        _, labels = sparse.csgraph.connected_components(m, directed=False)
+        return Graph(self.xy, m.indptr, m.indices, m.data), labels
+
+    def links(self, p: np.ndarray, clearance: bool = True) -> dict[int, float]:
+        """Roadmap nodes a straight, free segment joins to point p, with the segment lengths.
+        With clearance=False the segment need only miss obstacles (the vehicle's own position may
+        lie within the clearance of a wall it has just seen)."""
+        assert self.map is not None, "update() the roadmap with a map first"
+        k = min(self.k, len(self.xy))
+        dist, idx = self.tree.query(np.asarray(p, dtype=float), k=k)
+        out: dict[int, float] = {}
+        for d, i in zip(np.atleast_1d(dist), np.atleast_1d(idx), strict=True):
+            i = int(i)
+            if self.node_valid[i] and self.map.segment_free(p, self.xy[i], self.step, clearance):
+                out[i] = float(d)
+        return out
+
+    def shortest(self, p: np.ndarray, q: np.ndarray, p_clearance: bool = True) -> Route | None:
+        """The shortest path from p to q through the roadmap (or straight, when that is free)."""
+        assert self.map is not None, "update() the roadmap with a map first"
+        p, q = np.asarray(p, dtype=float), np.asarray(q, dtype=float)
+        direct = float(np.hypot(*(q - p)))
+        if self.map.segment_free(p, q, self.step, p_clearance):
+            return Route(np.array([p, q]), direct)
+        src = self.links(p, p_clearance)
+        dst = self.links(q)
+        if not src or not dst:
+            return None
+        found = self.graph.search(src, dst, (float(q[0]), float(q[1])))
+        if found is None:
+            return None
+        nodes, cost = found
+        return Route(np.vstack([p, self.xy[nodes], q]), cost)

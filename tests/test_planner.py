@@ -1,0 +1,260 @@
+"""The planner's parts on hand-made inputs: A*, the roadmap, Algorithm 1, the utility, the
+strategies, and the planner's typed failures."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+from scipy import sparse
+from scipy.sparse.csgraph import dijkstra
+
+from vmnav.services.planner import actions as act
+from vmnav.services.planner.astar import Graph
+from vmnav.services.planner.core import Planner, occupied_points
+from vmnav.services.planner.roadmap import ClearanceMap, Roadmap, build_prm, polyline_samples
+from vmnav.services.planner.strategies import choose, make_strategy
+from vmnav.services.planner.utility import CostMap, utility
+from vmnav.shared import topics
+from vmnav.shared.bus import Envelope
+from vmnav.shared.config import PlannerConfig
+from vmnav.shared.errors import ConfigError
+from vmnav.shared.messages import Goal, OccupancyGrid, PoseEstimate, VirtualMap
+
+
+def random_graph(seed: int, n: int = 300, radius: float = 14.0):
+    rng = np.random.default_rng(seed)
+    xy = rng.uniform(0, 100, size=(n, 2))
+    d = np.hypot(*(xy[:, None] - xy[None]).transpose(2, 0, 1))
+    i, j = np.nonzero(np.triu(d < radius, 1))
+    w = d[i, j] * rng.uniform(1.0, 1.5, len(i))  # weights at least the distance: A* admissible
+    m = sparse.coo_matrix((np.r_[w, w], (np.r_[i, j], np.r_[j, i])), shape=(n, n)).tocsr()
+    return xy, m
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_astar_equals_scipy_shortest_paths(seed):
+    xy, m = random_graph(seed)
+    g = Graph(xy, m.indptr, m.indices, m.data)
+    dist = dijkstra(m, directed=False)
+    rng = np.random.default_rng(seed + 10)
+    checked = 0
+    for a, b in rng.integers(0, len(xy), size=(60, 2)):
+        found = g.search({int(a): 0.0}, {int(b): 0.0}, tuple(xy[b]))
+        if not np.isfinite(dist[a, b]):
+            assert found is None
+            continue
+        nodes, cost = found
+        assert cost == pytest.approx(dist[a, b], rel=1e-12)
+        assert nodes[0] == a and nodes[-1] == b
+        # the node sequence is a real path of that cost
+        walked = sum(m[u, v] for u, v in zip(nodes[:-1], nodes[1:], strict=True))
+        assert walked == pytest.approx(cost, rel=1e-12)
+        checked += 1
+    assert checked > 30
+
+
+def test_astar_with_several_sources_and_targets():
+    xy, m = random_graph(5)
+    g = Graph(xy, m.indptr, m.indices, m.data)
+    dist = dijkstra(m, directed=False)
+    goal = np.array([50.0, 50.0])
+    sources = {3: 2.0, 17: 0.5}
+    near = np.argsort(np.hypot(*(xy - goal).T))[:4]
+    targets = {int(t): float(np.hypot(*(xy[t] - goal))) for t in near}
+    nodes, cost = g.search(sources, targets, tuple(goal))
+    expected = min(c + dist[s, t] + targets[t] for s, c in sources.items() for t in targets)
+    assert cost == pytest.approx(expected, rel=1e-12)
+
+
+def grid_with(boxes, size=(100.0, 60.0), res=0.5):
+    """An occupancy grid (percent) with fully occupied boxes (x0, y0, x1, y1), the rest free."""
+    rows, cols = int(size[1] / res), int(size[0] / res)
+    occ = np.zeros((rows, cols), np.int8)
+    for x0, y0, x1, y1 in boxes:
+        occ[int(y0 / res):int(y1 / res), int(x0 / res):int(x1 / res)] = 100
+    return OccupancyGrid(0, (0.0, 0.0), res, occ)
+
+
+WALL = (45.0, 0.0, 55.0, 45.0)  # a wall from the south edge with a 15 m gap in the north
+
+
+def test_clearance_keeps_off_obstacles():
+    c = ClearanceMap(grid_with([WALL]), 85, 3.0, (0, 0, 100, 60))
+    assert not c.free(np.array([[50.0, 20.0]]))[0]
+    assert not c.free(np.array([[43.0, 20.0]]))[0]  # within the clearance
+    assert c.free(np.array([[40.0, 20.0]]))[0]
+    assert c.free(np.array([[43.0, 20.0]]), clearance=False)[0]
+    assert not c.free(np.array([[-1.0, 20.0]]))[0]  # outside the bounds
+    assert c.free_point(40.0, 20.0) and not c.free_point(43.0, 20.0)
+
+
+@pytest.fixture(scope="module")
+def prm():
+    c = ClearanceMap(grid_with([WALL]), 85, 3.0, (0, 0, 100, 60))
+    xy, edges = build_prm(c, 400, 10, seed=7, edge_step_m=0.5)
+    return c, xy, edges
+
+
+def test_prm_is_seeded_and_its_edges_are_free(prm):
+    c, xy, edges = prm
+    assert len(xy) == 400 and len(edges) > 800
+    again = build_prm(c, 400, 10, seed=7, edge_step_m=0.5)
+    other = build_prm(c, 400, 10, seed=8, edge_step_m=0.5)
+    assert np.array_equal(again[0], xy) and np.array_equal(again[1], edges)
+    assert not np.array_equal(other[0][:20], xy[:20])
+    assert c.free(xy).all()
+    for a, b in edges[::7]:
+        assert c.segment_free(xy[a], xy[b], 0.5)
+
+
+def test_shortest_path_goes_around_the_wall_and_replans_when_blocked(prm):
+    c, xy, edges = prm
+    roadmap = Roadmap(xy, edges, 0.5, 8)
+    roadmap.update(c)
+    start, goal = np.array([20.0, 20.0]), np.array([80.0, 20.0])
+    route = roadmap.shortest(start, goal)
+    assert route is not None
+    assert route.points[:, 1].max() > 45.0  # through the northern gap
+    assert c.free(polyline_samples(route.points, 0.5)).all()
+    assert route.length_m >= 2 * math.hypot(30, 25) - 1e-6  # no shorter than via the gap
+    # an obstacle observed in the gap closes it: the edges through it drop out
+    closed = ClearanceMap(grid_with([WALL, (45.0, 45.0, 55.0, 60.0)]), 85, 3.0, (0, 0, 100, 60))
+    assert roadmap.update(closed) > 0
+    assert roadmap.shortest(start, goal) is None
+
+
+def test_algorithm_1_picks_the_candidates_closest_to_the_path_with_separation():
+    sd = np.array([[0.0, 0.0], [100.0, 0.0]])
+    centres = np.array([[30.0, 20.0], [70.0, -40.0]])
+    xy, heading = act.revisit_circles(centres, 15.0, 36)
+    chosen = act.place_revisiting(xy, heading, sd, n_pr=3, d_pr_m=10.0)
+    # the circle around (30, 20) reaches down to y = 5: its bottom points are the closest
+    assert chosen[0].xy == pytest.approx((30.0, 5.0))
+    assert chosen[0].heading_rad == pytest.approx(math.pi / 2)  # faces its cluster
+    # its neighbours at 260..240 deg lie within d_pr of it; the next at 230 and 310 deg do not
+    c, s = math.cos(math.radians(230)), math.sin(math.radians(230))
+    expected = {(30.0, 5.0), (round(30 + 15 * c, 6), round(20 + 15 * s, 6)),
+                (round(30 - 15 * c, 6), round(20 + 15 * s, 6))}
+    assert {(round(a.xy[0], 6), round(a.xy[1], 6)) for a in chosen} == expected
+    for a in chosen:
+        for b in chosen:
+            if a is not b:
+                assert math.dist(a.xy, b.xy) >= 10.0
+    # no more than there are
+    assert len(act.place_revisiting(xy, heading, sd, n_pr=500, d_pr_m=10.0)) < len(xy)
+
+
+def test_clusters_of_occupied_cells():
+    occ = grid_with([(10, 10, 14, 14), (80, 40, 84, 44)])
+    c = ClearanceMap(occ, 85, 3.0, (0, 0, 100, 60))
+    pts = occupied_points(c, 2.0)
+    centres = act.cluster_centres(pts, 2, seed=0)
+    centres = centres[np.argsort(centres[:, 0])]
+    assert centres == pytest.approx(np.array([[12.0, 12.0], [82.0, 42.0]]), abs=0.01)
+
+
+def test_shortest_distance_actions_along_the_path():
+    path = np.array([[0.0, 0.0], [10.0, 0.0], [10.0, 40.0]])
+    (a,) = act.shortest_distance_actions(path, 25.0, 1)
+    assert a.xy == pytest.approx((10.0, 15.0)) and a.heading_rad == pytest.approx(math.pi / 2)
+    near = act.shortest_distance_actions(np.array([[0.0, 0.0], [5.0, 0.0]]), 25.0, 1)
+    assert near[0].xy == (5.0, 0.0)  # the goal when it is nearer than d_sd
+    assert len(act.shortest_distance_actions(path, 10.0, 3)) == 3
+
+
+def vmap_of(logdet: np.ndarray, res: float = 2.0) -> VirtualMap:
+    s = np.exp(logdet / 2.0)  # cov = s I: log det = 2 log s
+    return VirtualMap(0, (0.0, 0.0), res, s, np.zeros_like(s), s.copy())
+
+
+def test_utility_equals_the_sum_by_hand():
+    rng = np.random.default_rng(3)
+    logdet = rng.uniform(-3, 4, size=(10, 20))
+    cm = CostMap(vmap_of(logdet))
+    # along row 2 (y in [4, 6)) from x = 1 to x = 15: columns 0..7
+    path = np.array([[1.0, 5.0], [15.0, 5.0]])
+    t = cm.terms(path, 0.5)
+    assert t.cells == 8
+    assert t.uncertainty == pytest.approx(logdet[2, 0:8].sum(), rel=1e-9)
+    assert t.length_m == pytest.approx(14.0)
+    assert utility(t, 3.0) == pytest.approx(-logdet[2, 0:8].sum() - 42.0)
+    # an L: up column 7 from row 2 to row 6; the corner cell counts once
+    path = np.array([[1.0, 5.0], [15.0, 5.0], [15.0, 13.0]])
+    t = cm.terms(path, 0.5)
+    expected = logdet[2, 0:8].sum() + logdet[3:7, 7].sum()
+    assert t.uncertainty == pytest.approx(expected, rel=1e-9) and t.cells == 12
+
+
+def test_strategies_choose_by_their_utility():
+    logdet = np.full((30, 30), 4.0)
+    logdet[:, 20:] = -4.0  # well-localised water in the east
+    cm = CostMap(vmap_of(logdet))
+    short = np.array([[10.0, 2.0], [10.0, 58.0]])
+    detour = np.array([[10.0, 2.0], [45.0, 2.0], [45.0, 58.0], [10.0, 58.0]])
+    vm = make_strategy("vm", 3.0, 0.5)
+    sd = make_strategy("sd", 3.0, 0.5)
+    assert choose(sd.score([short, detour], cm)) == 0
+    # 56 m through 28 cells of log det 4 vs 126 m with ~46 cells at -4: VM takes the detour
+    # only when alpha is small enough
+    assert choose(make_strategy("vm", 0.5, 0.5).score([short, detour], cm)) == 1
+    assert choose(vm.score([short, detour], cm)) == 0
+    with pytest.raises(ConfigError, match="not written yet"):
+        make_strategy("em", 3.0, 0.5)
+
+
+def planner_inbox(goal_xy, pose_xy, occupancy, vmap=None, tol=2.0):
+    inbox = [Envelope.wrap(topics.GOAL, 0, Goal(x_m=goal_xy[0], y_m=goal_xy[1], tolerance_m=tol)),
+             Envelope.wrap(topics.SLAM_POSE, 0, PoseEstimate(
+                 x_m=pose_xy[0], y_m=pose_xy[1], yaw_rad=0.0,
+                 covariance=tuple(np.eye(3).reshape(-1) * 0.01))),
+             Envelope.wrap(topics.SLAM_OCCUPANCY, 0, occupancy)]
+    if vmap is not None:
+        inbox.append(Envelope.wrap(topics.VIRTUAL_MAP, 0, vmap))
+    return inbox
+
+
+def small_planner(strategy="vm"):
+    cfg = PlannerConfig(roadmap_milestones=300, strategy=strategy)
+    return Planner("planner", cfg, make_strategy(strategy, 3.0, 0.5), (0, 0, 100, 60), 0)
+
+
+@pytest.mark.parametrize(("goal", "pose", "why"), [
+    ((50.0, 20.0), (20.0, 20.0), "inside an obstacle"),
+    ((150.0, 20.0), (20.0, 20.0), "outside the map"),
+    ((80.0, 20.0), (50.0, 20.0), "vehicle's estimated position"),
+])
+def test_planner_fails_with_a_reason(goal, pose, why):
+    p = small_planner("sd")
+    out = p.step(100_000_000, planner_inbox(goal, pose, grid_with([WALL])))
+    paths = [e.decode() for e in out if e.topic == topics.PATH]
+    assert len(paths) == 1 and paths[0].kind == "none" and why in paths[0].reason
+    assert p.step(200_000_000, []) == []  # and it stays quiet
+
+
+def test_planner_fails_when_no_path_exists():
+    closed = grid_with([WALL, (45.0, 45.0, 55.0, 60.0)])
+    out = small_planner("sd").step(0, planner_inbox((80.0, 20.0), (20.0, 20.0), closed))
+    (path,) = [e.decode() for e in out if e.topic == topics.PATH]
+    assert path.kind == "none" and path.reason.startswith("no path from (20.0, 20.0)")
+
+
+def test_planner_publishes_candidates_path_and_timing():
+    logdet = np.full((30, 50), 4.0)
+    out = small_planner("vm").step(0, planner_inbox(
+        (80.0, 20.0), (20.0, 20.0), grid_with([WALL]), vmap_of(logdet)))
+    by = {}
+    for e in out:
+        by.setdefault(e.topic, []).append(e.decode())
+    (cands,) = by[topics.CANDIDATES]
+    (path,) = by[topics.PATH]
+    assert cands.candidates[0].kind == "sd" and path.trigger == "start"
+    assert {c.kind for c in cands.candidates} == {"sd", "pr"}
+    chosen = cands.candidates[cands.chosen]
+    assert chosen.utility == max(c.utility for c in cands.candidates)
+    assert tuple(path.waypoint) == tuple(chosen.waypoint)
+    for c in cands.candidates:  # every candidate runs from the vehicle to the goal
+        assert c.path[0] == pytest.approx((20.0, 20.0)) and c.path[-1] == pytest.approx((80, 20))
+    names = {t.name for t in by[topics.timing("planner")]}
+    assert {"roadmap", "utility", "astar", "replan"} <= names
