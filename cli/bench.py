@@ -268,6 +268,7 @@ def bench_slam(world: str, laps: int, console: Console) -> dict[str, Any]:
     duration = sensors[-1].stamp_ns + cfg.run.tick_ns
     slam = build("slam", RunContext("bench", cfg, ("slam",), None, {}))
     times: list[float] = []
+    map_times: list[float] = []
     cpus = os.sched_getaffinity(0) if hasattr(os, "sched_getaffinity") else None
     if cpus:
         os.sched_setaffinity(0, {min(cpus)})
@@ -283,21 +284,29 @@ def bench_slam(world: str, laps: int, console: Console) -> dict[str, Any]:
                     i += 1
                 for out in slam.step(t, batch):
                     if out.topic == topics.timing(slam.name):
-                        times.append(json.loads(out.payload)["wall_s"])
+                        m = json.loads(out.payload)
+                        (times if m["name"] == "keyframe" else map_times).append(m["wall_s"])
             console.print(f"lap {lap + 1}/{laps}: {len(times)} keyframes")
     if cpus:
         os.sched_setaffinity(0, cpus)
     ms = np.array(times) * 1e3
+    map_ms = np.array(map_times) * 1e3
     results: dict[str, Any] = {"world": world, "laps": laps, "keyframes": len(ms)}
-    table = Table("keyframes", "median ms", "p99 ms", title=f"vmnav bench slam ({world})")
+    table = Table("keyframes", "update median ms", "update p99 ms", "map + messages median ms",
+                  "map + messages p99 ms", title=f"vmnav bench slam ({world}): keyframe update = "
+                  "registration + loop search + iSAM2 + marginals")
     for at in (100, 500, 1000):
         window = ms[max(0, at - 25): at + 25]
+        mwin = map_ms[max(0, at - 25): at + 25]
         if len(ms) < at:
-            table.add_row(str(at), "not reached", f"({len(ms)} keyframes)")
+            table.add_row(str(at), "not reached", f"({len(ms)} keyframes)", "", "")
             continue
         results[f"at_{at}"] = {"median_ms": float(np.median(window)),
-                               "p99_ms": float(np.percentile(window, 99))}
-        table.add_row(str(at), f"{np.median(window):.1f}", f"{np.percentile(window, 99):.1f}")
+                               "p99_ms": float(np.percentile(window, 99)),
+                               "map_median_ms": float(np.median(mwin)),
+                               "map_p99_ms": float(np.percentile(mwin, 99))}
+        table.add_row(str(at), f"{np.median(window):.1f}", f"{np.percentile(window, 99):.1f}",
+                      f"{np.median(mwin):.1f}", f"{np.percentile(mwin, 99):.1f}")
     Console().print(table)
     return results
 

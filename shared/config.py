@@ -244,6 +244,9 @@ class SlamConfig(_Section):
     occupancy_clamp: float = Field(5.0, gt=0)
     occupancy_free_step_m: float = Field(0.6, gt=0, description="free-space sample spacing")
     occupancy_margin_m: float = Field(20.0, ge=0, description="grid extends past the world")
+    occupancy_move_m: float = Field(0.1, gt=0, description="a submap moves with its keyframe "
+                                    "once the keyframe (or its scan's far end) moved this far")
+    occupancy_move_deg: float = Field(0.5, gt=0, description="... or turned this much")
 
 
 class MapperConfig(_Section):

@@ -12,7 +12,7 @@ Per keyframe (every `keyframe_distance_m` or `keyframe_angle_deg` of dead-reckon
   3. iSAM2 update;
   4. loop-closure candidates: keyframes within the search radius, matched by sampled search and
      ICP, kept when they overlap enough, accepted by PCM;
-  5. the occupancy submap of the keyframe, the whole map rebuilt when a loop closes.
+  5. the occupancy submap of the keyframe; submaps of keyframes the optimiser moved move along.
 
 From a prior (`load_prior`, a mission): the prior's keyframes, scans and factors come first (the
 paper's initial factor graph f^0), its occupancy map lies under the mission's submaps, the first
@@ -114,9 +114,16 @@ class Slam:
         self.pending.scans.append((dr, points, free, hits))
         if self._keyframe_due(dr):
             wall0 = time.perf_counter()
-            self._keyframe(env.stamp_ns, dr, out)
+            kf = self._keyframe(env.stamp_ns, dr)
+            wall1 = time.perf_counter()
+            self._publish(kf, out)
+            wall2 = time.perf_counter()
+            # the keyframe update (registration, loop search, iSAM2, marginals) and the map
+            # update with the messages, timed apart
             out.append(Envelope.wrap(topics.timing(self.name), env.stamp_ns,
-                                     Timing(name="keyframe", wall_s=time.perf_counter() - wall0)))
+                                     Timing(name="keyframe", wall_s=wall1 - wall0)))
+            out.append(Envelope.wrap(topics.timing(self.name), env.stamp_ns,
+                                     Timing(name="map", wall_s=wall2 - wall1)))
 
     def _keyframe_due(self, dr: gtsam.Pose2) -> bool:
         if len(self.keyframes) == self.first_key:
@@ -147,7 +154,7 @@ class Slam:
                  for k in keys if len(self.keyframes[k].points)]
         return np.vstack(parts) if parts else np.zeros((0, 2))
 
-    def _keyframe(self, stamp_ns: int, dr: gtsam.Pose2, out: list[Envelope]) -> None:
+    def _keyframe(self, stamp_ns: int, dr: gtsam.Pose2) -> Keyframe:
         cfg = self.cfg
         key = len(self.keyframes)
         points, free, hits = self._gather(dr)
@@ -172,10 +179,10 @@ class Slam:
                                     covariance=_cov9(np.diag([big, big,
                                                               cfg.heading_sigma_rad**2]))))
         self.backend.update()
-        closed = self._loop_closures(key)
-        if closed:
+        if self._loop_closures(key):
             self.backend.update(extra_iterations=2)
-        self._publish(kf, closed, out)
+        self.marginals = {k.key: self.backend.marginal(k.key) for k in self.keyframes}
+        return kf
 
     def _sequential_match(self, key: int, odometry: gtsam.Pose2) -> None:
         cfg = self.cfg
@@ -278,12 +285,12 @@ class Slam:
 
     # -- outputs
 
-    def _publish(self, kf: Keyframe, closed: bool, out: list[Envelope]) -> None:
+    def _publish(self, kf: Keyframe, out: list[Envelope]) -> None:
         poses = {k.key: _pose(self.backend.pose(k.key)) for k in self.keyframes}
+        # keyframes the optimiser moved carry their submaps along: the deformable map
+        self.occupancy.move({k: p for k, p in poses.items() if k in self.occupancy.placed},
+                            self.cfg.occupancy_move_m, math.radians(self.cfg.occupancy_move_deg))
         self.occupancy.add(kf.key, poses[kf.key], kf.free, kf.hits)
-        if closed:  # keyframes moved: the map moves with them
-            self.occupancy.rebuild(poses)
-        self.marginals = {k: self.backend.marginal(k) for k in poses}
         keys = tuple(poses)
         graph = PoseGraph(
             keys=keys, stamps_ns=tuple(k.stamp_ns for k in self.keyframes),

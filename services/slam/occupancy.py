@@ -26,7 +26,9 @@ class DeformableOccupancy:
         self.hit, self.miss, self.clamp = hit, miss, clamp
         self.log_odds = np.zeros(self.shape, np.float32)
         self.seen = np.zeros(self.shape, bool)
+        self._scratch = np.zeros(self.shape[0] * self.shape[1], np.int8)
         self.submaps: dict[int, tuple[np.ndarray, np.ndarray]] = {}
+        self.placed: dict[int, tuple[float, float, float]] = {}  # where each submap lies now
         # a fixed layer under the submaps: a prior exploration's map, which a mission does not
         # deform (the prior's keyframes carry no submaps of their own)
         self.base_log_odds = np.zeros(self.shape, np.float32)
@@ -54,29 +56,42 @@ class DeformableOccupancy:
         self.seen |= self.base_seen
 
     def _cells(self, pose: tuple[float, float, float], local: np.ndarray) -> np.ndarray:
+        """Flat grid indices of local points placed at `pose` (inside the grid; may repeat)."""
         c, s = math.cos(pose[2]), math.sin(pose[2])
-        world = local @ np.array([[c, s], [-s, c]]) + np.array(pose[:2])
+        world = local @ np.array([[c, s], [-s, c]], dtype=np.float32) + np.array(
+            pose[:2], dtype=np.float32)
         ij = np.floor((world - self.origin) / self.res).astype(np.int64)[:, ::-1]  # (row, col)
         ok = (ij[:, 0] >= 0) & (ij[:, 0] < self.shape[0]) & (ij[:, 1] >= 0) & (
             ij[:, 1] < self.shape[1])
-        flat = ij[ok, 0] * self.shape[1] + ij[ok, 1]
-        return np.unique(flat)  # a scan votes once per cell
+        return ij[ok, 0] * self.shape[1] + ij[ok, 1]
 
-    def _place(self, pose: tuple[float, float, float], free: np.ndarray, hits: np.ndarray) -> None:
-        grid, seen = self.log_odds.reshape(-1), self.seen.reshape(-1)
+    def _place(self, pose: tuple[float, float, float], free: np.ndarray, hits: np.ndarray,
+               sign: float = 1.0) -> None:
+        """Add a submap's votes at `pose` (sign -1: take them back; log-odds add up, so a
+        submap moves exactly by taking it back at its old pose and adding it at its new one).
+
+        A submap votes once per cell, and a cell it both saw free and hit counts as hit: the
+        cells are marked in a scratch grid (hit over free), and a fancy-indexed update applies
+        once per index however often it repeats, so no sorting is needed."""
         free_cells = self._cells(pose, free)
         hit_cells = self._cells(pose, hits)
-        free_cells = np.setdiff1d(free_cells, hit_cells, assume_unique=True)
-        grid[free_cells] -= self.miss
-        grid[hit_cells] += self.hit
-        seen[free_cells] = True
-        seen[hit_cells] = True
+        mark = self._scratch
+        mark[free_cells] = 1
+        mark[hit_cells] = 2
+        touched = np.concatenate([free_cells, hit_cells])
+        delta = np.where(mark[touched] == 2, self.hit, -self.miss).astype(np.float32)
+        grid = self.log_odds.reshape(-1)
+        grid[touched] += sign * delta
+        mark[touched] = 0
+        if sign > 0:
+            self.seen.reshape(-1)[touched] = True
 
     def add(self, key: int, pose: tuple[float, float, float], free: np.ndarray,
             hits: np.ndarray) -> None:
         """Keep keyframe `key`'s submap and place it at `pose`."""
         self.submaps[key] = (self._thin(free), self._thin(hits))
         self._place(pose, *self.submaps[key])
+        self.placed[key] = pose
 
     def _thin(self, local: np.ndarray) -> np.ndarray:
         """One point per grid-sized cell of the keyframe's own frame: the scans gathered into a
@@ -94,6 +109,26 @@ class DeformableOccupancy:
         self.seen[:] = self.base_seen
         for key in sorted(self.submaps):
             self._place(poses[key], *self.submaps[key])
+            self.placed[key] = poses[key]
+
+    def move(self, poses: dict[int, tuple[float, float, float]], tolerance_m: float,
+             tolerance_rad: float) -> int:
+        """Move the submaps whose keyframes moved more than the tolerances since they were
+        placed (far cheaper than `rebuild` when a loop closure moves a part of the trajectory);
+        returns how many moved. Cells that only the moved submaps saw keep their `seen` mark."""
+        moved = 0
+        for key in sorted(self.submaps):
+            old, new = self.placed[key], poses[key]
+            turn = abs((new[2] - old[2] + math.pi) % (2 * math.pi) - math.pi)
+            # a turn moves the far end of a 30 m scan by range x angle
+            if math.hypot(new[0] - old[0], new[1] - old[1]) + 30.0 * turn <= tolerance_m and (
+                    turn <= tolerance_rad):
+                continue
+            self._place(old, *self.submaps[key], sign=-1.0)
+            self._place(new, *self.submaps[key])
+            self.placed[key] = new
+            moved += 1
+        return moved
 
     def message(self, stamp_ns: int) -> OccupancyGrid:
         """The observed part of the grid, as occupancy percent (-1: never observed)."""

@@ -89,8 +89,14 @@ def icp(source: np.ndarray, target: np.ndarray, guess: tuple[float, float, float
 
 def sampled_search(source: np.ndarray, target: np.ndarray, guess: tuple[float, float, float],
                    half_m: float, step_m: float, half_rad: float, step_rad: float,
-                   inlier_m: float) -> tuple[tuple[float, float, float], int]:
-    """The pose on the grid around `guess` that puts the most source points near the target."""
+                   inlier_m: float, max_points: int = 300) -> tuple[tuple[float, float, float],
+                                                                    int]:
+    """The pose on the grid around `guess` that puts the most source points near the target.
+
+    Scoring uses at most `max_points` of the source (every k-th point): the search only has to
+    land in ICP's basin, and ICP refines with them all."""
+    if len(source) > max_points:
+        source = source[:: math.ceil(len(source) / max_points)]
     cell = inlier_m / 2
     lo = target.min(axis=0) - half_m - 35.0
     hi = target.max(axis=0) + half_m + 35.0
@@ -104,16 +110,17 @@ def sampled_search(source: np.ndarray, target: np.ndarray, guess: tuple[float, f
     for dth in np.arange(-half_rad, half_rad + 1e-9, step_rad):
         th = guess[2] + dth
         base = transform(source, (guess[0], guess[1], th))
-        cy = np.floor((base[None, :, 1] + offsets[:, None] - lo[1]) / cell).astype(int)
-        for dx in offsets:  # all dy at once: a (n_dy, n_points) lookup
-            cx = np.broadcast_to(np.floor((base[:, 0] + dx - lo[0]) / cell).astype(int), cy.shape)
-            inside = (cx >= 0) & (cx < shape[0]) & (cy >= 0) & (cy < shape[1])
-            hits = np.zeros(cy.shape, dtype=bool)
-            hits[inside] = near[cx[inside], cy[inside]]
-            counts = hits.sum(axis=1)
-            k = int(np.argmax(counts))
-            if counts[k] > best_count:
-                best, best_count = (guess[0] + dx, guess[1] + offsets[k], th), int(counts[k])
+        # every (dx, dy) at once: a (n_dx, n_dy, n_points) lookup
+        cx = np.floor((base[None, None, :, 0] + offsets[:, None, None] - lo[0]) / cell)
+        cy = np.floor((base[None, None, :, 1] + offsets[None, :, None] - lo[1]) / cell)
+        cx, cy = np.broadcast_arrays(cx.astype(int), cy.astype(int))
+        inside = (cx >= 0) & (cx < shape[0]) & (cy >= 0) & (cy < shape[1])
+        hits = np.zeros(cx.shape, dtype=bool)
+        hits[inside] = near[cx[inside], cy[inside]]
+        counts = hits.sum(axis=2)
+        i, j = np.unravel_index(int(np.argmax(counts)), counts.shape)
+        if counts[i, j] > best_count:
+            best, best_count = (guess[0] + offsets[i], guess[1] + offsets[j], th), int(counts[i, j])
     return best, best_count
 
 
