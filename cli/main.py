@@ -408,9 +408,12 @@ def mission(
     status = result.status
     state = status.state if status else "none"
     png = _draw_mission(record, env, f"{name}, goal {goal}, {planner} planner, seed {seed}")
+    reason = status.reason if status else ""
+    if state not in ("reached", "failed"):
+        reason = {"time-limit": f"the time limit ({max_sim_time:g} s simulated) ran out",
+                  "interrupted": "interrupted"}.get(result.stop_reason, result.stop_reason)
     summary = {"env": name, "goal": goal, "planner": planner, "seed": seed, "runner": runner,
-               "reached": state == "reached", "state": state,
-               "reason": status.reason if status else result.stop_reason,
+               "reached": state == "reached", "state": state, "reason": reason,
                "sim_time_s": result.end_ns / 1e9, "wall_s": round(wall, 2), **report.to_json(),
                "prior": str(prior), "recording": str(record), "png": str(png)}
     console.print(

@@ -36,3 +36,17 @@ def test_bench_slam_explores_when_needed_and_times_keyframes(tmp_path):
     figures = json.loads(proc.stdout.strip().splitlines()[-1])
     assert figures["keyframes"] > 20
     assert (tmp_path / "recordings" / "explore-pool-0.mcap").exists()
+
+
+def test_bench_planner_times_utility_and_astar_per_replan(tmp_path):
+    from pathlib import Path
+
+    pool = Path(__file__).parent / "fixtures" / "pool.toml"
+    proc = run_cli("bench", "planner", "--world", str(pool), "--positions", "3", "--json",
+                   timeout=600, cwd=tmp_path)
+    assert proc.returncode == 0, proc.stderr
+    figures = json.loads(proc.stdout.strip().splitlines()[-1])["pool"]
+    assert figures["vm"]["replans"] == figures["sd"]["replans"] == 9  # 3 positions x 3 goals
+    assert figures["sd"]["candidates_median"] == 1 < figures["vm"]["candidates_median"]
+    for row in figures.values():
+        assert row["utility_ms_median"] > 0 and row["astar_ms_median"] >= 0

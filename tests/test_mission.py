@@ -164,3 +164,13 @@ def test_a_planner_failure_ends_the_mission_with_its_reason(prior, tmp_path):
     assert result.status.state == "failed" and result.stop_reason == "terminal"
     assert result.status.reason.startswith("planner: the goal (70.0, 10.0) lies inside")
     assert inspect(path).truncated is False  # the recording is finished
+
+
+def test_a_mission_out_of_time_says_so_and_exits_non_zero(prior, tmp_path):
+    proc = run_cli("mission", POOL, "--goal", "2", "--prior", str(prior), "--runner", "inproc",
+                   "--max-sim-time", "5", "--record", str(tmp_path / "short.mcap"), "--json",
+                   timeout=300)
+    assert proc.returncode == 1, proc.stderr
+    summary = json.loads(proc.stdout.strip().splitlines()[-1])
+    assert not summary["reached"] and "time limit (5 s simulated)" in summary["reason"]
+    assert summary["sim_time_s"] == pytest.approx(5.0, abs=0.2)
