@@ -372,7 +372,7 @@ def mission(
     a prior exploration; record it, draw it (PNG beside the recording) and report it.
 
     Exits 0 when the goal is reached, 1 when the mission failed or ran out of time."""
-    from vmnav.shared.analysis import mission_report
+    from vmnav.shared.analysis import load_run, mission_report, mission_trace
     from vmnav.shared.config import load_config
     from vmnav.shared.prior import load_prior
     from vmnav.shared.wiring import graph
@@ -404,10 +404,12 @@ def mission(
                       f"({result.status.state if result.status else 'no status'}); the recorder "
                       f"wrote {record}")
         return
-    report = mission_report(record)
+    run = load_run(record)
+    trace = mission_trace(record, run=run)
+    report = mission_report(record, run=run, trace=trace)
     status = result.status
     state = status.state if status else "none"
-    png = _draw_mission(record, env, f"{name}, goal {goal}, {planner} planner, seed {seed}")
+    png = _draw_mission(record, env, trace, f"{name}, goal {goal}, {planner} planner, seed {seed}")
     reason = status.reason if status else ""
     if state not in ("reached", "failed"):
         reason = {"time-limit": f"the time limit ({max_sim_time:g} s simulated) ran out",
@@ -430,12 +432,11 @@ def mission(
         raise typer.Exit(1)
 
 
-def _draw_mission(record: Path, env: str, title: str) -> Path:
+def _draw_mission(record: Path, env: str, trace, title: str) -> Path:  # type: ignore[no-untyped-def]
     """The mission's PNG beside its recording, with the candidates of its first replan that
     chose a place-revisiting action (else of its first replan)."""
     from vmnav.cli.plots import plot_mission
     from vmnav.shared import topics
-    from vmnav.shared.analysis import mission_trace
     from vmnav.shared.recording import iter_envelopes
     from vmnav.shared.world import load_world
 
@@ -449,7 +450,7 @@ def _draw_mission(record: Path, env: str, title: str) -> Path:
             if shown is None and c.candidates and c.candidates[c.chosen].kind == "pr":
                 shown = c
     png = record.with_suffix(".png")
-    return plot_mission(vmap, load_world(env), mission_trace(record), shown or first, title, png)
+    return plot_mission(vmap, load_world(env), trace, shown or first, title, png)
 
 
 @app.command(rich_help_panel="Recordings")

@@ -205,8 +205,10 @@ class MissionTrace:
         return np.hypot(*(self.estimate[:, :2] - self.truth[:, :2]).T)
 
 
-def mission_trace(path: Path, allow_truncated: bool = False) -> MissionTrace:
-    run = load_run(path, allow_truncated)
+def mission_trace(path: Path, allow_truncated: bool = False,
+                  run: RunData | None = None) -> MissionTrace:
+    """The estimate against the truth; `run`: the recording's `load_run`, when already read."""
+    run = run or load_run(path, allow_truncated)
     stamps, est, cov = [], [], []
     for env in iter_envelopes(path, allow_truncated):
         if env.topic == topics.SLAM_POSE:
@@ -241,8 +243,11 @@ class MissionReport:
         return {k: (round(v, 4) if isinstance(v, float) else v) for k, v in self.__dict__.items()}
 
 
-def mission_report(path: Path, allow_truncated: bool = False) -> MissionReport:
-    trace = mission_trace(path, allow_truncated)
+def mission_report(path: Path, allow_truncated: bool = False, run: RunData | None = None,
+                   trace: MissionTrace | None = None) -> MissionReport:
+    """The mission's summary figures; `run` and `trace`, when already read, are not read again."""
+    run = run or load_run(path, allow_truncated)
+    trace = trace or mission_trace(path, allow_truncated, run)
     replans = revisits = 0
     timing: dict[str, list[float]] = {"utility": [], "astar": []}
     loops, first_key = 0, None
@@ -264,7 +269,6 @@ def mission_report(path: Path, allow_truncated: bool = False) -> MissionReport:
             loops = sum(f["kind"] == "loop" and max(f["keys"]) > first_key for f in m["factors"])
     u, e = trace.uncertainty, trace.error_m
     nan = float("nan")
-    run = load_run(path, allow_truncated)
     return MissionReport(
         distance_m=run.truth.length_m,
         uncertainty_mean=float(u.mean()) if len(u) else nan,
