@@ -210,19 +210,14 @@ def bench_mapper(worlds: list[str], repeats: int, console: Console) -> dict[str,
 
     from vmnav.services.mapper.builder import build
     from vmnav.services.mapper.service import params_of
-    from vmnav.shared import topics
-    from vmnav.shared.recording import iter_envelopes
+    from vmnav.shared.prior import load_prior
 
     cfg = load_config()
     params = params_of(cfg)
     priors = {}
     for world in worlds:
-        path = prior_of(world, console)
-        last = {}
-        for env in iter_envelopes(path):
-            if env.topic in (topics.SLAM_GRAPH, topics.SLAM_OCCUPANCY):
-                last[env.topic] = env
-        priors[world] = (last[topics.SLAM_GRAPH].decode(), last[topics.SLAM_OCCUPANCY].decode())
+        prior = load_prior(prior_of(world, console))
+        priors[world] = (prior.graph, prior.occupancy)
     priors["synthetic-1000"] = synthetic_prior(1000, 300.0, 200.0)
     results: dict[str, Any] = {"repeats": repeats}
     table = Table("prior", "keyframes", "cells", "median build s",
@@ -256,12 +251,7 @@ def bench_slam(world: str, laps: int, console: Console) -> dict[str, Any]:
     from vmnav.shared.recording import iter_envelopes
     from vmnav.shared.wiring import RunContext, build
 
-    path = Path("recordings") / f"explore-{Path(world).stem}-0.mcap"
-    if not path.exists():
-        console.print(f"no exploration of {world}: exploring it first ({path})")
-        cfg = load_config(mission={"world": world, "route": "explore"},
-                          control={"pose_source": "slam/pose"}, run={"max_sim_time_s": 3600.0})
-        launch("explore", graph("explore"), cfg, "inproc", path)
+    path = prior_of(world, console)
     cfg = recorded_config(path) or load_config(mission={"world": world})
     sensors = [e for e in iter_envelopes(path) if e.topic in (topics.DVL, topics.IMU,
                                                               topics.SONAR)]
