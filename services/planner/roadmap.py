@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from functools import cached_property
 
 import numpy as np
 from scipy import ndimage, sparse
@@ -40,7 +41,6 @@ class ClearanceMap:
         else:
             self.blocked = np.zeros_like(self.obstacle)
         self.shape = self.obstacle.shape
-        self._blocked_list = self.blocked.tolist()
 
     def cells(self, xy: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """(flat cell index or -1 outside the grid, inside-the-bounds mask) of points (N, 2)."""
@@ -60,6 +60,11 @@ class ClearanceMap:
         hit = np.zeros(len(flat), dtype=bool)
         hit[flat >= 0] = grid[flat[flat >= 0]]
         return in_bounds & ~hit
+
+    @cached_property
+    def _blocked_list(self) -> list[list[bool]]:
+        # nested lists index fastest one element at a time; only the roadmap's growth needs them
+        return self.blocked.tolist()
 
     def free_point(self, x: float, y: float) -> bool:
         """`free` for one point, fast enough to be OMPL's state validity checker."""
