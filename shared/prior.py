@@ -4,6 +4,7 @@ keyframe's `slam/scan` and the last `slam/occupancy` of an exploration recording
 from __future__ import annotations
 
 from dataclasses import dataclass
+from functools import lru_cache
 from pathlib import Path
 
 from vmnav.shared import topics
@@ -25,8 +26,20 @@ class Prior:
 
 
 def load_prior(path: Path) -> Prior:
-    """Read a prior; a file that is missing, cut short or not an exploration is a clear error."""
+    """Read a prior; a file that is missing, cut short or not an exploration is a clear error.
+
+    Read once per process and file version: an in-process mission's launcher, SLAM and mapper
+    all load the same prior. Its users only read it."""
     path = Path(path)
+    try:
+        st = path.stat()
+    except OSError:
+        return _load(path, 0, 0)  # _load reports the missing file
+    return _load(path, st.st_mtime_ns, st.st_size)
+
+
+@lru_cache(maxsize=2)
+def _load(path: Path, mtime_ns: int, size: int) -> Prior:
     last: dict[str, bytes] = {}
     scans: dict[int, bytes] = {}
     for env in iter_envelopes(path):
