@@ -192,6 +192,9 @@ class SlamConfig(_Section):
     """Sonar SLAM (Bruce, Wang et al. JOE 2022, as summarised in the paper's Sec. IV-A)."""
 
     cfar: CfarConfig = CfarConfig()
+    feature_returns: str = Field("first", pattern="^(first|all)$", description="first: one "
+                                 "point per beam, at the centre of its first run of CFAR "
+                                 "detections; all: every detected cell")
     voxel_m: float = Field(0.3, gt=0, description="feature point down-sampling")
     outlier_radius_m: float = Field(1.0, gt=0)
     outlier_min_neighbors: int = Field(2, ge=0)
@@ -208,6 +211,8 @@ class SlamConfig(_Section):
                                      "inflated well past the white noise); 0: none")
     sequential_keyframes: int = Field(3, ge=1, description="match against the previous few")
     icp_max_distance_m: float = Field(1.5, gt=0, description="correspondence distance")
+    normal_neighbors: int = Field(20, ge=3, description="points in each target point's "
+                                  "neighbourhood for its line normal (point-to-line ICP)")
     icp_min_fitness: float = Field(0.5, gt=0, le=1, description="overlap needed to accept")
     icp_min_points: int = Field(20, ge=3)
     icp_max_correction_m: float = Field(0.3, gt=0, description="reject matches farther off "
@@ -218,17 +223,43 @@ class SlamConfig(_Section):
     loop_candidates: int = Field(2, ge=1, description="closest candidates tried per keyframe")
     loop_max_heading_deg: float = Field(60.0, gt=0, description="candidates only from "
                                         "similar headings")
-    loop_submap_keyframes: int = Field(3, ge=0, description="old keyframes each side in the "
+    loop_submap_keyframes: int = Field(5, ge=0, description="old keyframes each side in the "
                                        "loop target")
+    loop_source_keyframes: int = Field(4, ge=0, description="keyframes before the new one "
+                                       "that join its scan as the loop source (more structure, "
+                                       "fewer ambiguous matches)")
+    loop_heading_sigma_deg: float = Field(2.0, gt=0, description="how well the estimate knows "
+                                          "a loop's relative heading (the IMU's heading bias "
+                                          "wanders by about this between visits): a prior in "
+                                          "the loop ICP")
+    loop_point_sigma_m: float = Field(0.3, gt=0, description="spread of a sonar point about "
+                                      "its surface, to weigh that prior against the points")
+    loop_refine_distance_m: float = Field(0.5, gt=0, description="a second ICP with this "
+                                          "correspondence distance refines each loop match")
+    loop_restart_m: float = Field(1.5, gt=0, description="repeatability test: ICP again from "
+                                  "the match moved this far along +-x and +-y ...")
+    loop_max_spread_m: float = Field(0.3, gt=0, description="... and reject the loop when any "
+                                     "restart ends farther than this from the match "
+                                     "(more than one answer: an ambiguous match)")
     loop_search_m: float = Field(4.0, ge=0, description="sampled search half-width at least, m")
-    loop_search_max_m: float = Field(4.0, ge=0, description="... and at most (3 sigma between); "
-                                     "wider windows found more wrong loops on vmnav's worlds")
+    loop_search_max_m: float = Field(6.0, ge=0, description="... and at most (3 sigma between); "
+                                     "the trestles' piles repeat every 10 m, and a window "
+                                     "that reaches the next pile finds the aliased match")
     loop_search_step_m: float = Field(0.5, gt=0)
+    loop_rival_max_m: float = Field(15.0, ge=0, description="uniqueness test: look for rival "
+                                    "alignments as far as 3 sigma of the estimate, at most this")
+    loop_rival_exclude_m: float = Field(3.0, gt=0, description="a rival lies at least this far "
+                                        "from the match")
+    loop_max_rival_ratio: float = Field(0.9, gt=0, description="reject a loop when a rival "
+                                        "puts this share of the match's points near the target "
+                                        "(within loop_refine_distance_m)")
     loop_inlier_m: float = Field(1.5, gt=0, description="a point within this of the target "
                                  "counts for the sampled search's consensus")
-    loop_search_deg: float = Field(10.0, ge=0)
-    loop_search_step_deg: float = Field(2.5, gt=0)
-    loop_min_fitness: float = Field(0.6, gt=0, le=1)
+    loop_search_deg: float = Field(4.0, ge=0, description="heading half-width of the sampled "
+                                   "search around the estimate's relative heading")
+    loop_search_step_deg: float = Field(1.0, gt=0)
+    loop_min_fitness: float = Field(0.75, gt=0, le=1, description="share of the source within "
+                                    "icp_max_distance_m of the target after the match")
     loop_min_points: int = Field(40, ge=3)
     loop_covariance_inflation: float = Field(10.0, ge=1, description="match covariances "
                                              "(ICP and loops): sonar points are not "

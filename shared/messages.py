@@ -252,7 +252,7 @@ class PoseGraph(JsonMessage):
     poses: tuple[Vec3, ...]
     covariances: tuple[Mat3, ...]
     factors: tuple[Factor, ...]
-    loops_rejected: int = 0  # loop-closure candidates PCM or overlap turned down so far
+    loops_rejected: int = 0  # loop matches turned down: ambiguous, or left out by PCM
 
 
 def _packed_fields(names: tuple[str, ...], numeric_type: int, size: int) -> list[Any]:

@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 from vmnav.services.sim.geometry import WorldGeometry
-from vmnav.services.slam import registration
+from vmnav.services.slam import features, registration
 from vmnav.services.slam.backend import Backend, X, rebuild
 from vmnav.services.slam.cfar import soca_cfar
 from vmnav.services.slam.pcm import LoopCandidate, consistent, max_clique
@@ -60,6 +60,73 @@ def test_registration_recovers_a_known_transform_of_a_simulated_scan_pair():
     assert match.fitness > 0.9
     cov = registration.match_covariance(source, target, match, 1.5)
     assert np.all(np.linalg.eigvalsh(cov) > 0)
+
+
+def test_first_returns_give_one_point_per_beam_at_the_first_surface():
+    # beam 3: a return spread over bins 39-41, centred on bin 40.3, and a second one behind it
+    image = np.zeros((150, 8))
+    image[39:42, 3] = [100.0, 200.0, 130.0]
+    image[90:92, 3] = [180.0, 180.0]
+    image[70, 5] = 150.0  # beam 5: one bin
+    rows, cols = np.nonzero(image)
+    centre, beams = features.first_returns(rows, cols, image[rows, cols])
+    np.testing.assert_array_equal(beams, [3, 5])
+    np.testing.assert_allclose(centre, [(39 * 100 + 40 * 200 + 41 * 130) / 430, 70.0])
+
+
+def _arc(radius: float, centre: tuple[float, float], lo_deg: float, hi_deg: float, n: int):
+    a = np.radians(np.linspace(lo_deg, hi_deg, n))
+    return np.column_stack([centre[0] + radius * np.cos(a), centre[1] + radius * np.sin(a)])
+
+
+def _rotated_about(point, angle):
+    """The pose that rotates the plane by `angle` about `point`."""
+    c, s = math.cos(angle), math.sin(angle)
+    px, py = point
+    return (px - (c * px - s * py), py - (s * px + c * py), angle)
+
+
+def test_a_heading_prior_settles_the_rotation_an_arc_leaves_free():
+    # one arc of a round pen: rotating about the pen's centre keeps it on itself
+    rng = np.random.default_rng(3)
+    target = _arc(12.5, (15.0, 0.0), 110, 250, 400) + rng.normal(0, 0.05, (400, 2))
+    source = _arc(12.5, (15.0, 0.0), 140, 220, 200) + rng.normal(0, 0.05, (200, 2))
+    # the true pose is the identity
+    start = _rotated_about((15.0, 0.0), math.radians(6))
+    free = registration.icp(source, target, start, 1.5, normal_k=20)
+    held = registration.icp(source, target, start, 1.5, normal_k=20,
+                            heading_prior=(0.0, 1000.0))
+    assert math.hypot(*free.pose[:2]) > 0.5  # without it ICP stays anywhere along the arc
+    assert math.hypot(*held.pose[:2]) < 0.05 and abs(held.pose[2]) < math.radians(0.2)
+
+
+def test_restarts_tell_an_ambiguous_match_from_a_determined_one():
+    wall = np.column_stack([np.linspace(0, 20, 200), np.full(200, 5.0)])
+    corner = np.vstack([wall, np.column_stack([np.full(100, 20.0), np.linspace(5, 15, 100)])])
+    for points, determined in ((wall, False), (corner, True)):
+        def align(pose, points=points):
+            return registration.icp(points, points, pose, 1.5, normal_k=20)
+
+        match = align((0.3, 0.2, 0.0))
+        assert registration.restarts_agree(align, match.pose, 1.5, 0.3) is determined
+
+
+def _pile(centre, radius=0.6, n=24):
+    a = np.linspace(0, 2 * np.pi, n, endpoint=False)
+    return np.column_stack([centre[0] + radius * np.cos(a), centre[1] + radius * np.sin(a)])
+
+
+def test_a_rival_alignment_shows_up_where_structure_repeats():
+    # a trestle: piles every 10 m; the source sees three of them, the target seven
+    target = np.vstack([_pile((10.0 * k, 0.0)) for k in range(-3, 4)])
+    source = np.vstack([_pile((10.0 * k, 0.0)) for k in range(-1, 2)])
+    assert registration.rival_ratio(source, target, (0.0, 0.0, 0.0), 12.0, 0.5, 0.5, 3.0) > 0.95
+    # within a window that the prior keeps shorter than the spacing, the match is unique
+    assert registration.rival_ratio(source, target, (0.0, 0.0, 0.0), 6.0, 0.5, 0.5, 3.0) < 0.5
+    # a corner of a pier does not repeat (a 3 m slide along its long side keeps 60 %)
+    wall = np.column_stack([np.linspace(0, 20, 200), np.full(200, 5.0)])
+    corner = np.vstack([wall, np.column_stack([np.full(100, 20.0), np.linspace(5, 15, 100)])])
+    assert registration.rival_ratio(corner, corner, (0.0, 0.0, 0.0), 12.0, 0.5, 0.5, 3.0) < 0.75
 
 
 def _line_estimate(n: int, drift: float = 0.0):

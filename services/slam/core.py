@@ -107,8 +107,11 @@ class Slam:
 
     def _on_sonar(self, env: Envelope, out: list[Envelope]) -> None:
         msg = env.decode()
-        rows, cols, _ = features.detections(msg, self.cfg.cfar)
-        points = features.polar_to_xy(msg, rows, cols)
+        rows, cols, intensities = features.detections(msg, self.cfg.cfar)
+        if self.cfg.feature_returns == "first":
+            points = features.polar_to_xy(msg, *features.first_returns(rows, cols, intensities))
+        else:
+            points = features.polar_to_xy(msg, rows, cols)
         free, hits = features.free_space(msg, rows, cols, self.cfg.occupancy_free_step_m)
         dr = gtsam.Pose2(*self.dr.pose)
         self.pending.scans.append((dr, points, free, hits))
@@ -191,7 +194,8 @@ class Slam:
         target = self._submap(range(first, key), self.backend.pose(key - 1))
         if len(source) < cfg.icp_min_points or len(target) < cfg.icp_min_points:
             return
-        match = registration.icp(source, target, _pose(odometry), cfg.icp_max_distance_m)
+        match = registration.icp(source, target, _pose(odometry), cfg.icp_max_distance_m,
+                                 normal_k=cfg.normal_neighbors)
         correction = odometry.between(gtsam.Pose2(*match.pose))
         if (match.fitness >= cfg.icp_min_fitness and match.inliers >= cfg.icp_min_points
                 and math.hypot(correction.x(), correction.y()) <= cfg.icp_max_correction_m
@@ -203,7 +207,8 @@ class Slam:
     def _loop_closures(self, key: int) -> bool:
         cfg = self.cfg
         here = self.backend.pose(key)
-        source = self.keyframes[key].points
+        first = max(self.first_key, key - cfg.loop_source_keyframes)
+        source = self._submap(range(first, key + 1), here)
         if len(source) >= cfg.loop_min_points:
             max_turn = math.radians(cfg.loop_max_heading_deg)
             near = sorted(
@@ -231,18 +236,45 @@ class Slam:
         if len(target) < cfg.loop_min_points:
             return None
         guess = _pose(old.between(self.backend.pose(key)))
-        # search as wide as the two poses' uncertainty says the guess may be off (3 sigma)
+        # search as wide as the two poses' uncertainty says the guess may be off (3 sigma); the
+        # heading is held by the IMU's absolute heading factors, so its window is fixed
         spread = self.marginals.get(j, np.zeros((3, 3))) + self.marginals.get(
             key - 1, np.zeros((3, 3)))
         half_m = float(np.clip(3.0 * math.sqrt(max(spread[0, 0], spread[1, 1])),
                                cfg.loop_search_m, cfg.loop_search_max_m))
-        half_rad = float(np.clip(3.0 * math.sqrt(spread[2, 2]), math.radians(cfg.loop_search_deg),
-                                 math.radians(3 * cfg.loop_search_deg)))
         start, _ = registration.sampled_search(
-            source, target, guess, half_m, cfg.loop_search_step_m, half_rad,
-            math.radians(cfg.loop_search_step_deg), cfg.loop_inlier_m)
-        match = registration.icp(source, target, start, cfg.icp_max_distance_m)
+            source, target, guess, half_m, cfg.loop_search_step_m,
+            math.radians(cfg.loop_search_deg), math.radians(cfg.loop_search_step_deg),
+            cfg.loop_inlier_m)
+        normals = registration.line_normals(target, cfg.normal_neighbors)
+        # the relative heading as a prior: weight = (point variance x inflation) / heading var
+        weight = (cfg.loop_point_sigma_m**2 * cfg.loop_covariance_inflation
+                  / math.radians(cfg.loop_heading_sigma_deg) ** 2)
+
+        def align(pose: tuple[float, float, float]) -> registration.Match:
+            m = registration.icp(source, target, pose, cfg.icp_max_distance_m,
+                                 heading_prior=(guess[2], weight), normals=normals)
+            return registration.icp(source, target, m.pose, cfg.loop_refine_distance_m,
+                                    heading_prior=(guess[2], weight), normals=normals)
+
+        match = align(start)
+        match = registration.score(source, target, match.pose, cfg.icp_max_distance_m)
         if match.fitness < cfg.loop_min_fitness or match.inliers < cfg.loop_min_points:
+            return None
+        # repeatability: from starts around the match, ICP must come back to it (an arc of a
+        # pen, a lone wall: where ICP ends depends on where it starts)
+        if not registration.restarts_agree(align, match.pose, cfg.loop_restart_m,
+                                           cfg.loop_max_spread_m):
+            self.rejected += 1
+            return None
+        # uniqueness: within the region the prior allows (3 sigma), no rival alignment as good
+        # (repeated structure: only the prior picks between the piles of a trestle)
+        rival_m = float(np.clip(3.0 * math.sqrt(max(spread[0, 0], spread[1, 1])),
+                                cfg.loop_search_m, cfg.loop_rival_max_m))
+        if registration.rival_ratio(source, target, match.pose, rival_m, cfg.loop_search_step_m,
+                                    cfg.loop_refine_distance_m,
+                                    cfg.loop_rival_exclude_m) > cfg.loop_max_rival_ratio:
+            self.rejected += 1
             return None
         return LoopCandidate(key, j, gtsam.Pose2(*match.pose),
                              self._match_cov(source, target, match), key)
@@ -252,7 +284,8 @@ class Slam:
         """Bruce's ICP noise as the floor, plus the match's own (inflated) covariance, which is
         large along the directions a scan pair leaves unconstrained."""
         cfg = self.cfg
-        cov = registration.match_covariance(source, target, match, cfg.icp_max_distance_m)
+        cov = registration.match_covariance(source, target, match, cfg.icp_max_distance_m,
+                                            normal_k=cfg.normal_neighbors)
         return cov * cfg.loop_covariance_inflation + np.diag(np.square(cfg.icp_sigmas))
 
     def _pcm(self, key: int) -> bool:

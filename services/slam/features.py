@@ -21,10 +21,34 @@ def detections(msg: SonarImage, cfg: CfarConfig) -> tuple[np.ndarray, np.ndarray
 
 
 def polar_to_xy(msg: SonarImage, rows: np.ndarray, cols: np.ndarray) -> np.ndarray:
+    """Body-frame points of image cells; `rows` may be fractional (a sub-bin range)."""
     bin_m = (msg.range_max_m - msg.range_min_m) / msg.n_bins
     r = msg.range_min_m + (rows + 0.5) * bin_m
     b = np.asarray(msg.bearings_rad)[cols]
     return np.column_stack([r * np.cos(b), r * np.sin(b)])
+
+
+def first_returns(rows: np.ndarray, cols: np.ndarray,
+                  intensities: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """One (fractional row, col) per beam: the intensity-weighted centre of the beam's first run
+    of consecutive detections.
+
+    A return is spread over several range bins (pulse length, range noise), and CFAR marks most
+    of them. Used as points, such a run makes every surface a band a metre thick, whose local
+    normals are noise and whose near edge moves with the viewpoint; that biased scan matching
+    toward zero motion and let arcs of circular pens match rotated. The run's centre is the
+    range the surface is at, and behind the first surface a forward-looking sonar sees nothing
+    but its own multipath and clutter."""
+    if len(rows) == 0:
+        return rows.astype(float), cols
+    order = np.lexsort((rows, cols))
+    rows, cols, w = rows[order], cols[order], intensities[order].astype(float)
+    starts = np.r_[True, (cols[1:] != cols[:-1]) | (rows[1:] != rows[:-1] + 1)]
+    run = np.cumsum(starts) - 1
+    centre = np.bincount(run, w * rows) / np.bincount(run, w)
+    run_cols = cols[starts]
+    first = np.r_[True, run_cols[1:] != run_cols[:-1]]
+    return centre[first], run_cols[first]
 
 
 def clean(points: np.ndarray, voxel_m: float, radius_m: float, min_neighbors: int) -> np.ndarray:

@@ -4,6 +4,8 @@
 * `sampled_search`: global initialisation by consensus-set maximisation over a grid of poses
   around the guess: the pose whose transformed source has the most points within `inlier_m` of
   the target wins (a distance transform of the rasterised target makes each count a lookup).
+* `rival_ratio`: how distinct a match is (the best shifted alternative's score over its own).
+* `restarts_agree`: the repeatability test of a match (ICP from several starts ends in one place).
 * `match_covariance`: the covariance of an aligned match from the point-to-line Hessian,
   Sigma = s^2 (sum J_i^T J_i)^-1 with J_i = n_i^T [I, R'(th) p_i] and s^2 the mean residual.
 
@@ -13,6 +15,7 @@ Poses are (x, y, theta) of the source frame in the target frame: p_t = R(theta) 
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 from dataclasses import dataclass
 
 import numpy as np
@@ -55,15 +58,24 @@ def line_normals(points: np.ndarray, k: int = 6) -> np.ndarray:
 
 
 def icp(source: np.ndarray, target: np.ndarray, guess: tuple[float, float, float],
-        max_distance_m: float, iterations: int = 30, huber_m: float = 0.3) -> Match:
+        max_distance_m: float, iterations: int = 30, huber_m: float = 0.3,
+        heading_prior: tuple[float, float] | None = None, normal_k: int = 6,
+        normals: np.ndarray | None = None) -> Match:
     """Point-to-line ICP in SE(2) (Censi, "An ICP variant using a point-to-line metric", ICRA
     2008), Gauss-Newton with Huber weights. Point-to-line lets a scan slide along a wall, where
     point-to-point ICP is pulled toward zero motion by the ends of the wall that the sonar's
-    aperture cuts; the sliding shows in `match_covariance` instead of biasing the pose."""
+    aperture cuts; the sliding shows in `match_covariance` instead of biasing the pose.
+
+    `heading_prior` = (theta, weight) adds weight * (pose theta - theta)^2 to the cost (weight in
+    m^2 / rad^2 of point-to-line residual): the maximum a posteriori match when the relative
+    heading is known from a compass. It settles what the points leave free: a scan of an arc
+    can rotate about the arc's centre while staying on it, but not against a known heading.
+    `normals` (of `target`, from `line_normals`) saves recomputing them for several starts."""
     if len(source) < 3 or len(target) < 3:
         return Match(guess, 0.0, math.inf, 0)
     tree = cKDTree(target)
-    normals = line_normals(target)
+    if normals is None:
+        normals = line_normals(target, normal_k)
     pose = np.array(guess, dtype=float)
     for _ in range(iterations):
         c, s = math.cos(pose[2]), math.sin(pose[2])
@@ -79,12 +91,47 @@ def icp(source: np.ndarray, target: np.ndarray, guess: tuple[float, float, float
         J = np.column_stack([n, np.einsum("ni,ni->n", n, dr)])
         w = np.where(np.abs(r) <= huber_m, 1.0, huber_m / np.maximum(np.abs(r), 1e-12))
         H = J.T @ (J * w[:, None]) + 1e-6 * np.eye(3)
-        step = -np.linalg.solve(H, J.T @ (w * r))
+        g = J.T @ (w * r)
+        if heading_prior is not None:
+            H[2, 2] += heading_prior[1]
+            g[2] += heading_prior[1] * math.remainder(pose[2] - heading_prior[0], math.tau)
+        step = -np.linalg.solve(H, g)
         pose += step
         if np.hypot(step[0], step[1]) < 1e-4 and abs(step[2]) < 1e-5:
             break
     pose[2] = math.atan2(math.sin(pose[2]), math.cos(pose[2]))
     return score(source, target, tuple(float(v) for v in pose), max_distance_m)
+
+
+def _near_target(target: np.ndarray, reach_m: float,
+                 inlier_m: float) -> tuple[np.ndarray, np.ndarray, float]:
+    """A raster (cell inlier_m / 2) of where a point lies within `inlier_m` of the target."""
+    cell = inlier_m / 2
+    lo = target.min(axis=0) - reach_m - 35.0
+    hi = target.max(axis=0) + reach_m + 35.0
+    shape = np.ceil((hi - lo) / cell).astype(int) + 1
+    occupied = np.ones(shape, dtype=bool)
+    idx = np.floor((target - lo) / cell).astype(int)
+    occupied[idx[:, 0], idx[:, 1]] = False
+    return distance_transform_edt(occupied) * cell <= inlier_m, lo, cell
+
+
+def _counts(source: np.ndarray, near: np.ndarray, lo: np.ndarray, cell: float,
+            pose: tuple[float, float, float], offsets: np.ndarray) -> np.ndarray:
+    """Source points near the target for every (dx, dy) in offsets x offsets around `pose`:
+    a (n_dx, n_dy, n_points) lookup."""
+    base = transform(source, pose)
+    cx = np.floor((base[None, None, :, 0] + offsets[:, None, None] - lo[0]) / cell)
+    cy = np.floor((base[None, None, :, 1] + offsets[None, :, None] - lo[1]) / cell)
+    cx, cy = np.broadcast_arrays(cx.astype(int), cy.astype(int))
+    inside = (cx >= 0) & (cx < near.shape[0]) & (cy >= 0) & (cy < near.shape[1])
+    hits = np.zeros(cx.shape, dtype=bool)
+    hits[inside] = near[cx[inside], cy[inside]]
+    return hits.sum(axis=2)
+
+
+def _thin(points: np.ndarray, max_points: int) -> np.ndarray:
+    return points[:: math.ceil(len(points) / max_points)] if len(points) > max_points else points
 
 
 def sampled_search(source: np.ndarray, target: np.ndarray, guess: tuple[float, float, float],
@@ -95,37 +142,54 @@ def sampled_search(source: np.ndarray, target: np.ndarray, guess: tuple[float, f
 
     Scoring uses at most `max_points` of the source (every k-th point): the search only has to
     land in ICP's basin, and ICP refines with them all."""
-    if len(source) > max_points:
-        source = source[:: math.ceil(len(source) / max_points)]
-    cell = inlier_m / 2
-    lo = target.min(axis=0) - half_m - 35.0
-    hi = target.max(axis=0) + half_m + 35.0
-    shape = np.ceil((hi - lo) / cell).astype(int) + 1
-    occupied = np.ones(shape, dtype=bool)
-    idx = np.floor((target - lo) / cell).astype(int)
-    occupied[idx[:, 0], idx[:, 1]] = False
-    near = distance_transform_edt(occupied) * cell <= inlier_m
+    source = _thin(source, max_points)
+    near, lo, cell = _near_target(target, half_m, inlier_m)
     offsets = np.arange(-half_m, half_m + 1e-9, step_m)
     best, best_count = guess, -1
     for dth in np.arange(-half_rad, half_rad + 1e-9, step_rad):
         th = guess[2] + dth
-        base = transform(source, (guess[0], guess[1], th))
-        # every (dx, dy) at once: a (n_dx, n_dy, n_points) lookup
-        cx = np.floor((base[None, None, :, 0] + offsets[:, None, None] - lo[0]) / cell)
-        cy = np.floor((base[None, None, :, 1] + offsets[None, :, None] - lo[1]) / cell)
-        cx, cy = np.broadcast_arrays(cx.astype(int), cy.astype(int))
-        inside = (cx >= 0) & (cx < shape[0]) & (cy >= 0) & (cy < shape[1])
-        hits = np.zeros(cx.shape, dtype=bool)
-        hits[inside] = near[cx[inside], cy[inside]]
-        counts = hits.sum(axis=2)
+        counts = _counts(source, near, lo, cell, (guess[0], guess[1], th), offsets)
         i, j = np.unravel_index(int(np.argmax(counts)), counts.shape)
         if counts[i, j] > best_count:
             best, best_count = (guess[0] + offsets[i], guess[1] + offsets[j], th), int(counts[i, j])
     return best, best_count
 
 
+def rival_ratio(source: np.ndarray, target: np.ndarray, pose: tuple[float, float, float],
+                half_m: float, step_m: float, inlier_m: float, exclude_m: float,
+                max_points: int = 300) -> float:
+    """How well the best shift of at least `exclude_m` (within `half_m`) scores against the
+    match itself: source points within `inlier_m` of the target there over here. Near 1 where
+    the structure repeats (a trestle's piles every 10 m, a row of slip piles): the match is one
+    of several equally good ones, and only the prior picks between them."""
+    source = _thin(source, max_points)
+    near, lo, cell = _near_target(target, half_m, inlier_m)
+    offsets = np.arange(-half_m, half_m + 1e-9, step_m)
+    offsets = offsets - offsets[np.argmin(np.abs(offsets))]  # the grid passes through pose
+    counts = _counts(source, near, lo, cell, pose, offsets)
+    here = counts[np.argmin(np.abs(offsets)), np.argmin(np.abs(offsets))]
+    far = np.hypot(offsets[:, None], offsets[None, :]) >= exclude_m
+    return float(counts[far].max()) / max(int(here), 1) if far.any() else 0.0
+
+
+def restarts_agree(align: Callable[[tuple[float, float, float]], Match],
+                   pose: tuple[float, float, float], distance_m: float,
+                   max_spread_m: float) -> bool:
+    """Whether `align` (a registration from a start pose) comes back to `pose` from starts
+    `distance_m` away along +-x and +-y. A match of a lone wall or of one arc of a round pen
+    has a family of equally good answers, and where ICP ends in it depends on where it started:
+    such a match measures nothing along that family, however well it fits."""
+    x, y, th = pose
+    for dx, dy in ((distance_m, 0.0), (-distance_m, 0.0), (0.0, distance_m), (0.0, -distance_m)):
+        other = align((x + dx, y + dy, th)).pose
+        if math.hypot(other[0] - x, other[1] - y) > max_spread_m:
+            return False
+    return True
+
+
 def match_covariance(source: np.ndarray, target: np.ndarray, match: Match,
-                     max_distance_m: float, floor_m: float = 0.05) -> np.ndarray:
+                     max_distance_m: float, floor_m: float = 0.05,
+                     normal_k: int = 6) -> np.ndarray:
     """3x3 covariance of (x, y, theta) of an aligned match: s^2 (J^T J)^-1 of its point-to-line
     residuals at the solution, s^2 their mean square (at least floor_m^2). Along a lone wall the
     along-wall variance is large, as it should be."""
@@ -134,7 +198,7 @@ def match_covariance(source: np.ndarray, target: np.ndarray, match: Match,
     ok = np.isfinite(d)
     if ok.sum() < 3:
         return np.diag([1e2, 1e2, 1.0])
-    normals = line_normals(target)[j[ok]]
+    normals = line_normals(target, normal_k)[j[ok]]
     p = source[ok]
     c, s = math.cos(match.pose[2]), math.sin(match.pose[2])
     dr = np.column_stack([-s * p[:, 0] - c * p[:, 1], c * p[:, 0] - s * p[:, 1]])
