@@ -236,6 +236,8 @@ class SlamConfig(_Section):
                                       "its surface, to weigh that prior against the points")
     loop_refine_distance_m: float = Field(0.5, gt=0, description="a second ICP with this "
                                           "correspondence distance refines each loop match")
+    loop_coarse_points: int = Field(400, ge=10, description="the source is thinned to this "
+                                    "many points for the first ICP and the restarts")
     loop_restart_m: float = Field(1.5, gt=0, description="repeatability test: ICP again from "
                                   "the match moved this far along +-x and +-y ...")
     loop_max_spread_m: float = Field(0.3, gt=0, description="... and reject the loop when any "

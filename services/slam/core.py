@@ -29,6 +29,7 @@ from dataclasses import dataclass, field
 
 import gtsam
 import numpy as np
+from scipy.spatial import cKDTree
 
 from vmnav.services.slam import features, registration
 from vmnav.services.slam.backend import Backend, world_covariance
@@ -247,17 +248,25 @@ class Slam:
             math.radians(cfg.loop_search_deg), math.radians(cfg.loop_search_step_deg),
             cfg.loop_inlier_m)
         normals = registration.line_normals(target, cfg.normal_neighbors)
+        tree = cKDTree(target)
         # the relative heading as a prior: weight = (point variance x inflation) / heading var
         weight = (cfg.loop_point_sigma_m**2 * cfg.loop_covariance_inflation
                   / math.radians(cfg.loop_heading_sigma_deg) ** 2)
+        thin = registration.thin(source, cfg.loop_coarse_points)
 
-        def align(pose: tuple[float, float, float]) -> registration.Match:
-            m = registration.icp(source, target, pose, cfg.icp_max_distance_m,
-                                 heading_prior=(guess[2], weight), normals=normals)
-            return registration.icp(source, target, m.pose, cfg.loop_refine_distance_m,
-                                    heading_prior=(guess[2], weight), normals=normals)
+        def align(pose: tuple[float, float, float], refine_with: np.ndarray = thin
+                  ) -> registration.Match:
+            """ICP at the wide correspondence distance on a thinned source, then refined at
+            the tight one (on the full source for the match itself, thinned for restarts).
+            The prior's weight is per point, so it scales with the points used."""
+            w = weight * len(thin) / len(source)
+            m = registration.icp(thin, target, pose, cfg.icp_max_distance_m,
+                                 heading_prior=(guess[2], w), normals=normals, tree=tree)
+            w = weight * len(refine_with) / len(source)
+            return registration.icp(refine_with, target, m.pose, cfg.loop_refine_distance_m,
+                                    heading_prior=(guess[2], w), normals=normals, tree=tree)
 
-        match = align(start)
+        match = align(start, source)
         match = registration.score(source, target, match.pose, cfg.icp_max_distance_m)
         if match.fitness < cfg.loop_min_fitness or match.inliers < cfg.loop_min_points:
             return None

@@ -60,7 +60,7 @@ def line_normals(points: np.ndarray, k: int = 6) -> np.ndarray:
 def icp(source: np.ndarray, target: np.ndarray, guess: tuple[float, float, float],
         max_distance_m: float, iterations: int = 30, huber_m: float = 0.3,
         heading_prior: tuple[float, float] | None = None, normal_k: int = 6,
-        normals: np.ndarray | None = None) -> Match:
+        normals: np.ndarray | None = None, tree: cKDTree | None = None) -> Match:
     """Point-to-line ICP in SE(2) (Censi, "An ICP variant using a point-to-line metric", ICRA
     2008), Gauss-Newton with Huber weights. Point-to-line lets a scan slide along a wall, where
     point-to-point ICP is pulled toward zero motion by the ends of the wall that the sonar's
@@ -70,10 +70,11 @@ def icp(source: np.ndarray, target: np.ndarray, guess: tuple[float, float, float
     m^2 / rad^2 of point-to-line residual): the maximum a posteriori match when the relative
     heading is known from a compass. It settles what the points leave free: a scan of an arc
     can rotate about the arc's centre while staying on it, but not against a known heading.
-    `normals` (of `target`, from `line_normals`) saves recomputing them for several starts."""
+    `normals` (of `target`, from `line_normals`) and `tree` (its cKDTree) save recomputing them
+    for several starts."""
     if len(source) < 3 or len(target) < 3:
         return Match(guess, 0.0, math.inf, 0)
-    tree = cKDTree(target)
+    tree = cKDTree(target) if tree is None else tree
     if normals is None:
         normals = line_normals(target, normal_k)
     pose = np.array(guess, dtype=float)
@@ -130,7 +131,8 @@ def _counts(source: np.ndarray, near: np.ndarray, lo: np.ndarray, cell: float,
     return hits.sum(axis=2)
 
 
-def _thin(points: np.ndarray, max_points: int) -> np.ndarray:
+def thin(points: np.ndarray, max_points: int) -> np.ndarray:
+    """Every k-th point, at most `max_points`."""
     return points[:: math.ceil(len(points) / max_points)] if len(points) > max_points else points
 
 
@@ -142,7 +144,7 @@ def sampled_search(source: np.ndarray, target: np.ndarray, guess: tuple[float, f
 
     Scoring uses at most `max_points` of the source (every k-th point): the search only has to
     land in ICP's basin, and ICP refines with them all."""
-    source = _thin(source, max_points)
+    source = thin(source, max_points)
     near, lo, cell = _near_target(target, half_m, inlier_m)
     offsets = np.arange(-half_m, half_m + 1e-9, step_m)
     best, best_count = guess, -1
@@ -162,7 +164,7 @@ def rival_ratio(source: np.ndarray, target: np.ndarray, pose: tuple[float, float
     match itself: source points within `inlier_m` of the target there over here. Near 1 where
     the structure repeats (a trestle's piles every 10 m, a row of slip piles): the match is one
     of several equally good ones, and only the prior picks between them."""
-    source = _thin(source, max_points)
+    source = thin(source, max_points)
     near, lo, cell = _near_target(target, half_m, inlier_m)
     offsets = np.arange(-half_m, half_m + 1e-9, step_m)
     offsets = offsets - offsets[np.argmin(np.abs(offsets))]  # the grid passes through pose
