@@ -270,6 +270,9 @@ class SlamConfig(_Section):
     pcm_min_clique: int = Field(3, ge=1, description="consistent loops (of distinct new "
                                 "keyframes) needed to accept")
     pcm_window: int = Field(10, ge=1, description="keyframes a candidate waits for partners")
+    marginals_recent: int = Field(30, ge=1, description="after a keyframe without loop "
+                                  "closures, the marginals of this many keyframes before it "
+                                  "are recomputed (all of them after a loop closure)")
     robust_kernel: str = Field("cauchy:1.0", description="for loop factors; '' for none")
     occupancy_resolution_m: float = Field(0.2, gt=0, description="paper: 0.2 m")
     occupancy_hit: float = Field(0.85, gt=0, description="log-odds added at a return")

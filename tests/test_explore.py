@@ -5,10 +5,11 @@ from __future__ import annotations
 import json
 from pathlib import Path
 
+import gtsam
 import numpy as np
 import pytest
 
-from vmnav.services.slam.backend import rebuild
+from vmnav.services.slam.backend import X, rebuild
 from vmnav.shared import topics
 from vmnav.shared.analysis import slam_report
 from vmnav.shared.config import load_config
@@ -22,9 +23,9 @@ from .conftest import run_cli
 POOL = str(Path(__file__).parent / "fixtures" / "pool.toml")
 
 
-def explore(path: Path, runner: str, sim_s: float = 90.0):
+def explore(path: Path, runner: str, sim_s: float = 90.0, **slam):
     cfg = load_config(run={"max_sim_time_s": sim_s}, mission={"world": POOL},
-                      control={"pose_source": "slam/pose"})
+                      control={"pose_source": "slam/pose"}, slam=slam)
     return launch("explore", graph("explore"), cfg, runner, path)
 
 
@@ -63,6 +64,24 @@ def test_exploration_publishes_pose_graph_scans_and_map(runs):
     report = slam_report(path)
     assert report.keyframes == len(graph_msg.keys)
     assert report.slam_rmse_m < 5.0 and np.isfinite(report.mean_nees)
+
+
+def test_published_marginals_are_those_of_the_published_graph(tmp_path):
+    # SLAM recomputes only recent marginals after a keyframe without loop closures: the older
+    # ones it publishes must still be the graph's (here 10 recent of the run's 29; with 3 the
+    # oldest heading variances are 10 % off)
+    explore(tmp_path / "m.mcap", "inproc", marginals_recent=10)
+    last = None
+    for env in iter_envelopes(tmp_path / "m.mcap"):
+        if env.topic == topics.SLAM_GRAPH:
+            last = env
+    msg: PoseGraph = last.decode()
+    g, values = rebuild(msg)
+    marginals = gtsam.Marginals(g, values)
+    for key, cov in zip(msg.keys, msg.covariances, strict=True):
+        exact = marginals.marginalCovariance(X(key))
+        np.testing.assert_allclose(np.reshape(cov, (3, 3)), exact, rtol=0.02,
+                                   atol=1e-3 * np.abs(exact).max())
 
 
 def test_explore_command_reports_slam_against_truth(tmp_path):

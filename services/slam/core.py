@@ -153,10 +153,22 @@ class Slam:
 
     def _submap(self, keys: range, frame: gtsam.Pose2) -> np.ndarray:
         """Points of keyframes `keys`, in the frame of pose `frame` (current estimates)."""
-        parts = [registration.transform(self.keyframes[k].points,
-                                        _pose(frame.between(self.backend.pose(k))))
-                 for k in keys if len(self.keyframes[k].points)]
-        return np.vstack(parts) if parts else np.zeros((0, 2))
+        return self._submap_with_normals(keys, frame)[0]
+
+    def _submap_with_normals(self, keys: range,
+                          frame: gtsam.Pose2) -> tuple[np.ndarray, np.ndarray]:
+        """... and the line normals of the merged points."""
+        points = []
+        for k in keys:
+            kf = self.keyframes[k]
+            if not len(kf.points):
+                continue
+            rel = _pose(frame.between(self.backend.pose(k)))
+            points.append(registration.transform(kf.points, rel))
+        if not points:
+            return np.zeros((0, 2)), np.zeros((0, 2))
+        merged = np.vstack(points)
+        return merged, registration.line_normals(merged, self.cfg.normal_neighbors)
 
     def _keyframe(self, stamp_ns: int, dr: gtsam.Pose2) -> Keyframe:
         cfg = self.cfg
@@ -185,25 +197,37 @@ class Slam:
         self.backend.update()
         if self._loop_closures(key):
             self.backend.update(extra_iterations=2)
-        self.marginals = {k.key: self.backend.marginal(k.key) for k in self.keyframes}
+            self._refresh_marginals(0)
+        else:
+            # a keyframe joined by odometry (and ICP) changes the marginals of its recent
+            # predecessors only: information reaches back along the chain through the
+            # odometry's noise and fades within a few keyframes
+            self._refresh_marginals(key - cfg.marginals_recent)
         return kf
+
+    def _refresh_marginals(self, first: int) -> None:
+        for k in self.keyframes[max(first, 0):]:
+            self.marginals[k.key] = self.backend.marginal(k.key)
 
     def _sequential_match(self, key: int, odometry: gtsam.Pose2) -> None:
         cfg = self.cfg
         source = self.keyframes[key].points
         first = max(self.first_key, key - cfg.sequential_keyframes)
-        target = self._submap(range(first, key), self.backend.pose(key - 1))
+        target, normals = self._submap_with_normals(range(first, key),
+                                                    self.backend.pose(key - 1))
         if len(source) < cfg.icp_min_points or len(target) < cfg.icp_min_points:
             return
+        tree = cKDTree(target)
         match = registration.icp(source, target, _pose(odometry), cfg.icp_max_distance_m,
-                                 normal_k=cfg.normal_neighbors)
+                                 normals=normals, tree=tree)
         correction = odometry.between(gtsam.Pose2(*match.pose))
         if (match.fitness >= cfg.icp_min_fitness and match.inliers >= cfg.icp_min_points
                 and math.hypot(correction.x(), correction.y()) <= cfg.icp_max_correction_m
                 and abs(correction.theta()) <= math.radians(cfg.icp_max_correction_deg)):
             self.icp_accepted += 1
             self.backend.add(Factor(kind="icp", keys=(key - 1, key), measurement=match.pose,
-                                    covariance=_cov9(self._match_cov(source, target, match))))
+                                    covariance=_cov9(self._match_cov(source, target, match,
+                                                                     normals, tree))))
 
     def _loop_closures(self, key: int) -> bool:
         cfg = self.cfg
@@ -232,8 +256,9 @@ class Slam:
         span = cfg.loop_submap_keyframes
         # the target submap stays within j's own run (prior or mission)
         lo, hi = (0, self.first_key) if j < self.first_key else (self.first_key, key)
-        target = self._submap(range(max(lo, j - span), min(hi, key - cfg.loop_min_separation + 1,
-                                                           j + span + 1)), old)
+        target, normals = self._submap_with_normals(
+            range(max(lo, j - span), min(hi, key - cfg.loop_min_separation + 1, j + span + 1)),
+            old)
         if len(target) < cfg.loop_min_points:
             return None
         guess = _pose(old.between(self.backend.pose(key)))
@@ -247,7 +272,6 @@ class Slam:
             source, target, guess, half_m, cfg.loop_search_step_m,
             math.radians(cfg.loop_search_deg), math.radians(cfg.loop_search_step_deg),
             cfg.loop_inlier_m)
-        normals = registration.line_normals(target, cfg.normal_neighbors)
         tree = cKDTree(target)
         # the relative heading as a prior: weight = (point variance x inflation) / heading var
         weight = (cfg.loop_point_sigma_m**2 * cfg.loop_covariance_inflation
@@ -286,15 +310,16 @@ class Slam:
             self.rejected += 1
             return None
         return LoopCandidate(key, j, gtsam.Pose2(*match.pose),
-                             self._match_cov(source, target, match), key)
+                             self._match_cov(source, target, match, normals, tree), key)
 
-    def _match_cov(self, source: np.ndarray, target: np.ndarray,
-                   match: registration.Match) -> np.ndarray:
+    def _match_cov(self, source: np.ndarray, target: np.ndarray, match: registration.Match,
+                   normals: np.ndarray | None = None, tree: cKDTree | None = None) -> np.ndarray:
         """Bruce's ICP noise as the floor, plus the match's own (inflated) covariance, which is
         large along the directions a scan pair leaves unconstrained."""
         cfg = self.cfg
         cov = registration.match_covariance(source, target, match, cfg.icp_max_distance_m,
-                                            normal_k=cfg.normal_neighbors)
+                                            normal_k=cfg.normal_neighbors, normals=normals,
+                                            tree=tree)
         return cov * cfg.loop_covariance_inflation + np.diag(np.square(cfg.icp_sigmas))
 
     def _pcm(self, key: int) -> bool:

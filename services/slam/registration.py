@@ -191,16 +191,17 @@ def restarts_agree(align: Callable[[tuple[float, float, float]], Match],
 
 def match_covariance(source: np.ndarray, target: np.ndarray, match: Match,
                      max_distance_m: float, floor_m: float = 0.05,
-                     normal_k: int = 6) -> np.ndarray:
+                     normal_k: int = 6, normals: np.ndarray | None = None,
+                     tree: cKDTree | None = None) -> np.ndarray:
     """3x3 covariance of (x, y, theta) of an aligned match: s^2 (J^T J)^-1 of its point-to-line
     residuals at the solution, s^2 their mean square (at least floor_m^2). Along a lone wall the
     along-wall variance is large, as it should be."""
-    tree = cKDTree(target)
+    tree = cKDTree(target) if tree is None else tree
     d, j = tree.query(transform(source, match.pose), distance_upper_bound=max_distance_m)
     ok = np.isfinite(d)
     if ok.sum() < 3:
         return np.diag([1e2, 1e2, 1.0])
-    normals = line_normals(target, normal_k)[j[ok]]
+    normals = (line_normals(target, normal_k) if normals is None else normals)[j[ok]]
     p = source[ok]
     c, s = math.cos(match.pose[2]), math.sin(match.pose[2])
     dr = np.column_stack([-s * p[:, 0] - c * p[:, 1], c * p[:, 0] - s * p[:, 1]])
