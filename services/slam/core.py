@@ -10,8 +10,11 @@ Per keyframe (every `keyframe_distance_m` or `keyframe_angle_deg` of dead-reckon
   2. an odometry factor from dead reckoning, and an ICP factor when the scan matches the previous
      keyframes' scans well enough (else the odometry factor stands alone);
   3. iSAM2 update;
-  4. loop-closure candidates: keyframes within the search radius, matched by sampled search and
-     ICP, kept when they overlap enough, accepted by PCM;
+  4. loop-closure candidates: keyframes within the search radius; the new keyframe's recent
+     scans matched to the old one's neighbourhood by sampled search and ICP (with the heading
+     as a prior), kept when they overlap enough, when ICP restarted around the match returns
+     to it and when no rival alignment within the estimate's uncertainty fits as well; accepted
+     by PCM;
   5. the occupancy submap of the keyframe; submaps of keyframes the optimiser moved move along.
 
 From a prior (`load_prior`, a mission): the prior's keyframes, scans and factors come first (the
@@ -156,7 +159,7 @@ class Slam:
         return self._submap_with_normals(keys, frame)[0]
 
     def _submap_with_normals(self, keys: range,
-                          frame: gtsam.Pose2) -> tuple[np.ndarray, np.ndarray]:
+                             frame: gtsam.Pose2) -> tuple[np.ndarray, np.ndarray]:
         """... and the line normals of the merged points."""
         points = []
         for k in keys:
