@@ -156,22 +156,10 @@ class Slam:
 
     def _submap(self, keys: range, frame: gtsam.Pose2) -> np.ndarray:
         """Points of keyframes `keys`, in the frame of pose `frame` (current estimates)."""
-        return self._submap_with_normals(keys, frame)[0]
-
-    def _submap_with_normals(self, keys: range,
-                             frame: gtsam.Pose2) -> tuple[np.ndarray, np.ndarray]:
-        """... and the line normals of the merged points."""
-        points = []
-        for k in keys:
-            kf = self.keyframes[k]
-            if not len(kf.points):
-                continue
-            rel = _pose(frame.between(self.backend.pose(k)))
-            points.append(registration.transform(kf.points, rel))
-        if not points:
-            return np.zeros((0, 2)), np.zeros((0, 2))
-        merged = np.vstack(points)
-        return merged, registration.line_normals(merged, self.cfg.normal_neighbors)
+        parts = [registration.transform(self.keyframes[k].points,
+                                        _pose(frame.between(self.backend.pose(k))))
+                 for k in keys if len(self.keyframes[k].points)]
+        return np.vstack(parts) if parts else np.zeros((0, 2))
 
     def _keyframe(self, stamp_ns: int, dr: gtsam.Pose2) -> Keyframe:
         cfg = self.cfg
@@ -216,11 +204,10 @@ class Slam:
         cfg = self.cfg
         source = self.keyframes[key].points
         first = max(self.first_key, key - cfg.sequential_keyframes)
-        target, normals = self._submap_with_normals(range(first, key),
-                                                    self.backend.pose(key - 1))
+        target = self._submap(range(first, key), self.backend.pose(key - 1))
         if len(source) < cfg.icp_min_points or len(target) < cfg.icp_min_points:
             return
-        tree = cKDTree(target)
+        normals, tree = registration.line_normals(target, cfg.normal_neighbors), cKDTree(target)
         match = registration.icp(source, target, _pose(odometry), cfg.icp_max_distance_m,
                                  normals=normals, tree=tree)
         correction = odometry.between(gtsam.Pose2(*match.pose))
@@ -259,9 +246,8 @@ class Slam:
         span = cfg.loop_submap_keyframes
         # the target submap stays within j's own run (prior or mission)
         lo, hi = (0, self.first_key) if j < self.first_key else (self.first_key, key)
-        target, normals = self._submap_with_normals(
-            range(max(lo, j - span), min(hi, key - cfg.loop_min_separation + 1, j + span + 1)),
-            old)
+        target = self._submap(range(max(lo, j - span), min(hi, key - cfg.loop_min_separation + 1,
+                                                           j + span + 1)), old)
         if len(target) < cfg.loop_min_points:
             return None
         guess = _pose(old.between(self.backend.pose(key)))
@@ -269,13 +255,13 @@ class Slam:
         # heading is held by the IMU's absolute heading factors, so its window is fixed
         spread = self.marginals.get(j, np.zeros((3, 3))) + self.marginals.get(
             key - 1, np.zeros((3, 3)))
-        half_m = float(np.clip(3.0 * math.sqrt(max(spread[0, 0], spread[1, 1])),
-                               cfg.loop_search_m, cfg.loop_search_max_m))
+        three_sigma = 3.0 * math.sqrt(max(spread[0, 0], spread[1, 1]))
+        half_m = float(np.clip(three_sigma, cfg.loop_search_m, cfg.loop_search_max_m))
         start, _ = registration.sampled_search(
             source, target, guess, half_m, cfg.loop_search_step_m,
             math.radians(cfg.loop_search_deg), math.radians(cfg.loop_search_step_deg),
             cfg.loop_inlier_m)
-        tree = cKDTree(target)
+        normals, tree = registration.line_normals(target, cfg.normal_neighbors), cKDTree(target)
         # the relative heading as a prior: weight = (point variance x inflation) / heading var
         weight = (cfg.loop_point_sigma_m**2 * cfg.loop_covariance_inflation
                   / math.radians(cfg.loop_heading_sigma_deg) ** 2)
@@ -305,8 +291,7 @@ class Slam:
             return None
         # uniqueness: within the region the prior allows (3 sigma), no rival alignment as good
         # (repeated structure: only the prior picks between the piles of a trestle)
-        rival_m = float(np.clip(3.0 * math.sqrt(max(spread[0, 0], spread[1, 1])),
-                                cfg.loop_search_m, cfg.loop_rival_max_m))
+        rival_m = float(np.clip(three_sigma, cfg.loop_search_m, cfg.loop_rival_max_m))
         if registration.rival_ratio(source, target, match.pose, rival_m, cfg.loop_search_step_m,
                                     cfg.loop_refine_distance_m,
                                     cfg.loop_rival_exclude_m) > cfg.loop_max_rival_ratio:

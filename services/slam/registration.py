@@ -57,6 +57,22 @@ def line_normals(points: np.ndarray, k: int = 6) -> np.ndarray:
     return vecs[:, :, 0]  # eigenvector of the smallest eigenvalue
 
 
+def _point_to_line(source: np.ndarray, target: np.ndarray, normals: np.ndarray, tree: cKDTree,
+                   pose: tuple[float, float, float],
+                   max_distance_m: float) -> tuple[np.ndarray, np.ndarray]:
+    """Residuals r_i = n_i . (R p_i + t - q_i) of the source points with a target point within
+    `max_distance_m` at `pose`, and their Jacobians J_i = n_i^T [I, R'(th) p_i] (rows of J)."""
+    c, s = math.cos(pose[2]), math.sin(pose[2])
+    moved = transform(source, pose)
+    d, j = tree.query(moved, distance_upper_bound=max_distance_m)
+    ok = np.isfinite(d)
+    n = normals[j[ok]]
+    r = np.einsum("ni,ni->n", n, moved[ok] - target[j[ok]])
+    p = source[ok]
+    dr = np.column_stack([-s * p[:, 0] - c * p[:, 1], c * p[:, 0] - s * p[:, 1]])
+    return r, np.column_stack([n, np.einsum("ni,ni->n", n, dr)])
+
+
 def icp(source: np.ndarray, target: np.ndarray, guess: tuple[float, float, float],
         max_distance_m: float, iterations: int = 30, huber_m: float = 0.3,
         heading_prior: tuple[float, float] | None = None, normal_k: int = 6,
@@ -79,17 +95,9 @@ def icp(source: np.ndarray, target: np.ndarray, guess: tuple[float, float, float
         normals = line_normals(target, normal_k)
     pose = np.array(guess, dtype=float)
     for _ in range(iterations):
-        c, s = math.cos(pose[2]), math.sin(pose[2])
-        moved = transform(source, tuple(pose))
-        d, j = tree.query(moved, distance_upper_bound=max_distance_m)
-        ok = np.isfinite(d)
-        if ok.sum() < 3:
+        r, J = _point_to_line(source, target, normals, tree, tuple(pose), max_distance_m)
+        if len(r) < 3:
             break
-        n = normals[j[ok]]
-        r = np.einsum("ni,ni->n", n, moved[ok] - target[j[ok]])
-        p = source[ok]
-        dr = np.column_stack([-s * p[:, 0] - c * p[:, 1], c * p[:, 0] - s * p[:, 1]])
-        J = np.column_stack([n, np.einsum("ni,ni->n", n, dr)])
         w = np.where(np.abs(r) <= huber_m, 1.0, huber_m / np.maximum(np.abs(r), 1e-12))
         H = J.T @ (J * w[:, None]) + 1e-6 * np.eye(3)
         g = J.T @ (w * r)
@@ -197,15 +205,9 @@ def match_covariance(source: np.ndarray, target: np.ndarray, match: Match,
     residuals at the solution, s^2 their mean square (at least floor_m^2). Along a lone wall the
     along-wall variance is large, as it should be."""
     tree = cKDTree(target) if tree is None else tree
-    d, j = tree.query(transform(source, match.pose), distance_upper_bound=max_distance_m)
-    ok = np.isfinite(d)
-    if ok.sum() < 3:
+    normals = line_normals(target, normal_k) if normals is None else normals
+    r, J = _point_to_line(source, target, normals, tree, match.pose, max_distance_m)
+    if len(r) < 3:
         return np.diag([1e2, 1e2, 1.0])
-    normals = (line_normals(target, normal_k) if normals is None else normals)[j[ok]]
-    p = source[ok]
-    c, s = math.cos(match.pose[2]), math.sin(match.pose[2])
-    dr = np.column_stack([-s * p[:, 0] - c * p[:, 1], c * p[:, 0] - s * p[:, 1]])
-    J = np.column_stack([normals, np.einsum("ni,ni->n", normals, dr)])
-    r = np.einsum("ni,ni->n", normals, transform(p, match.pose) - target[j[ok]])
     sigma2 = max(float(np.mean(r**2)), floor_m**2)
     return sigma2 * np.linalg.inv(J.T @ J + 1e-9 * np.eye(3))
