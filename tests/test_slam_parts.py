@@ -202,3 +202,24 @@ def test_a_graph_message_rebuilds_the_identical_gtsam_graph():
     optimised = gtsam.LevenbergMarquardtOptimizer(graph, values).optimize()
     for k in backend.keys:
         assert optimised.atPose2(X(k)).equals(backend.pose(k), 1e-3)
+
+
+def test_moving_submaps_gives_the_map_of_placing_them_at_the_new_poses():
+    from vmnav.services.slam.occupancy import DeformableOccupancy
+
+    rng = np.random.default_rng(4)
+    submaps = {k: (rng.uniform(0, 20, (300, 2)), rng.uniform(0, 20, (60, 2))) for k in range(3)}
+    old = {0: (10.0, 10.0, 0.0), 1: (14.0, 11.0, 0.3), 2: (18.0, 12.0, 0.6)}
+    new = {0: (10.0, 10.0, 0.0), 1: (14.5, 10.2, 0.35), 2: (19.0, 11.0, 0.7)}
+
+    def grid():
+        return DeformableOccupancy((0.0, 0.0, 50.0, 50.0), 0.2, 0.85, 0.4, 5.0)
+
+    moved, fresh = grid(), grid()
+    for k, (free, hits) in submaps.items():
+        moved.add(k, old[k], free, hits)
+        fresh.add(k, new[k], free, hits)
+    assert moved.move(new, 0.1, math.radians(0.5)) == 2  # keyframe 0 stayed
+    np.testing.assert_allclose(moved.log_odds, fresh.log_odds, atol=1e-5)
+    # cells only the old placements saw stay observed: `seen` is a superset
+    assert (moved.seen >= fresh.seen).all() and (moved.seen != fresh.seen).any()

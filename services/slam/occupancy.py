@@ -3,7 +3,8 @@ pose graph SLAM and planning in 3D environments", IROS 2018, as the paper uses i
 
 Every keyframe keeps its own submap: the cells its sonar saw free and occupied, in the keyframe's
 frame. The global log-odds grid is the sum of the submaps placed at their keyframes' current
-poses, so when loop closures move keyframes the map moves with them (`rebuild`).
+poses, so when loop closures move keyframes the map moves with them (`move`: log-odds add
+up, so a submap moves by taking it back at its old pose and adding it at its new one).
 """
 
 from __future__ import annotations
@@ -95,7 +96,7 @@ class DeformableOccupancy:
 
     def _thin(self, local: np.ndarray) -> np.ndarray:
         """One point per grid-sized cell of the keyframe's own frame: the scans gathered into a
-        keyframe overlap, and each rebuild places every point again."""
+        keyframe overlap, and each move places every point again."""
         if len(local) == 0:
             return local.astype(np.float32).reshape(0, 2)
         ij = np.floor(local / self.res).astype(np.int64)
@@ -103,19 +104,12 @@ class DeformableOccupancy:
         cells = np.column_stack([key >> 32, (key & 0xFFFFFFFF).astype(np.int32)])
         return ((cells + 0.5) * self.res).astype(np.float32)
 
-    def rebuild(self, poses: dict[int, tuple[float, float, float]]) -> None:
-        """Place every submap again at its keyframe's current pose."""
-        self.log_odds[:] = self.base_log_odds
-        self.seen[:] = self.base_seen
-        for key in sorted(self.submaps):
-            self._place(poses[key], *self.submaps[key])
-            self.placed[key] = poses[key]
-
     def move(self, poses: dict[int, tuple[float, float, float]], tolerance_m: float,
              tolerance_rad: float) -> int:
         """Move the submaps whose keyframes moved more than the tolerances since they were
-        placed (far cheaper than `rebuild` when a loop closure moves a part of the trajectory);
-        returns how many moved. Cells that only the moved submaps saw keep their `seen` mark."""
+        placed (far cheaper than placing every submap again when a loop closure moves a part of
+        the trajectory); returns how many moved. Cells that only the moved submaps saw keep
+        their `seen` mark."""
         moved = 0
         for key in sorted(self.submaps):
             old, new = self.placed[key], poses[key]
