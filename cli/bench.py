@@ -257,8 +257,9 @@ def bench_slam(world: str, laps: int, console: Console) -> dict[str, Any]:
                                                               topics.SONAR)]
     duration = sensors[-1].stamp_ns + cfg.run.tick_ns
     slam = build("slam", RunContext("bench", cfg, ("slam",), None, {}))
-    times: list[float] = []
+    times: list[float] = []  # per keyframe: its update
     map_times: list[float] = []
+    loop_stages: list[list[float]] = []  # per keyframe: the loop stages of the ticks after it
     cpus = os.sched_getaffinity(0) if hasattr(os, "sched_getaffinity") else None
     if cpus:
         os.sched_setaffinity(0, {min(cpus)})
@@ -275,28 +276,45 @@ def bench_slam(world: str, laps: int, console: Console) -> dict[str, Any]:
                 for out in slam.step(t, batch):
                     if out.topic == topics.timing(slam.name):
                         m = json.loads(out.payload)
-                        (times if m["name"] == "keyframe" else map_times).append(m["wall_s"])
+                        if m["name"] == "keyframe":
+                            times.append(m["wall_s"])
+                            loop_stages.append([])
+                        elif m["name"] == "map":
+                            map_times.append(m["wall_s"])
+                        elif loop_stages:
+                            loop_stages[-1].append(m["wall_s"])
             console.print(f"lap {lap + 1}/{laps}: {len(times)} keyframes")
     if cpus:
         os.sched_setaffinity(0, cpus)
     ms = np.array(times) * 1e3
     map_ms = np.array(map_times) * 1e3
     results: dict[str, Any] = {"world": world, "laps": laps, "keyframes": len(ms)}
-    table = Table("keyframes", "update median ms", "update p99 ms", "map + messages median ms",
-                  "map + messages p99 ms", title=f"vmnav bench slam ({world}): keyframe update = "
-                  "registration + loop search + iSAM2 + marginals")
+    table = Table("keyframes", "update median ms", "update p99 ms", "loop stage p99 ms",
+                  "update + its loop stages median ms", "... p99 ms", "map + messages median ms",
+                  "map + messages p99 ms",
+                  title=f"vmnav bench slam ({world}): keyframe update = registration + iSAM2 + "
+                  "marginals (+ PCM of the loops verified since the last keyframe); loop stages "
+                  "= the loop search, one stage per tick between keyframes")
     for at in (100, 500, 1000):
-        window = ms[max(0, at - 25): at + 25]
-        mwin = map_ms[max(0, at - 25): at + 25]
         if len(ms) < at:
-            table.add_row(str(at), "not reached", f"({len(ms)} keyframes)", "", "")
+            table.add_row(str(at), "not reached", f"({len(ms)} keyframes)", "", "", "", "", "")
             continue
-        results[f"at_{at}"] = {"median_ms": float(np.median(window)),
-                               "p99_ms": float(np.percentile(window, 99)),
-                               "map_median_ms": float(np.median(mwin)),
-                               "map_p99_ms": float(np.percentile(mwin, 99))}
-        table.add_row(str(at), f"{np.median(window):.1f}", f"{np.percentile(window, 99):.1f}",
-                      f"{np.median(mwin):.1f}", f"{np.percentile(mwin, 99):.1f}")
+        span = slice(max(0, at - 25), at + 25)
+        window, mwin = ms[span], map_ms[span]
+        stages = [1e3 * np.array(s) for s in loop_stages[span]]
+        flat = np.concatenate(stages) if any(len(s) for s in stages) else np.zeros(1)
+        total = window + np.array([s.sum() for s in stages])
+        row = {"median_ms": float(np.median(window)), "p99_ms": float(np.percentile(window, 99)),
+               "loop_stage_median_ms": float(np.median(flat)),
+               "loop_stage_p99_ms": float(np.percentile(flat, 99)),
+               "with_loop_median_ms": float(np.median(total)),
+               "with_loop_p99_ms": float(np.percentile(total, 99)),
+               "map_median_ms": float(np.median(mwin)),
+               "map_p99_ms": float(np.percentile(mwin, 99))}
+        results[f"at_{at}"] = row
+        table.add_row(str(at), *(f"{row[k]:.1f}" for k in (
+            "median_ms", "p99_ms", "loop_stage_p99_ms", "with_loop_median_ms",
+            "with_loop_p99_ms", "map_median_ms", "map_p99_ms")))
     Console().print(table)
     return results
 

@@ -845,8 +845,9 @@ def bench_slam(
     laps: Annotated[int, typer.Option(min=1, help="times the sensor stream is fed")] = 3,
     json_out: Annotated[bool, typer.Option("--json", help="print JSON")] = False,
 ) -> None:
-    """SLAM keyframe update time (registration, loop search, iSAM2, marginals, map), median and
-    p99 around 100, 500 and 1000 keyframes, on one core."""
+    """SLAM time per keyframe on one core, median and p99 around 100, 500 and 1000 keyframes:
+    the keyframe update (registration, iSAM2, marginals, PCM), each loop-verification stage
+    (one per tick between keyframes), their sum per keyframe, and the map update."""
     from vmnav.cli.bench import bench_slam as run_bench
 
     results = run_bench(world, laps, console)

@@ -2,19 +2,22 @@
 
 inputs:  sensors/dvl, sensors/imu, sensors/sonar
 outputs: slam/pose (every tick), and per keyframe slam/graph, slam/scan, slam/occupancy,
-         slam/timing (wall time of the keyframe update)
+         slam/timing (wall time of the keyframe update, of the map update, and of each stage
+         of loop verification run in a tick between keyframes)
 
 Per keyframe (every `keyframe_distance_m` or `keyframe_angle_deg` of dead-reckoned motion):
   1. the sonar features since the last keyframe, carried into the new keyframe's frame by dead
      reckoning, are its scan;
   2. an odometry factor from dead reckoning, and an ICP factor when the scan matches the previous
      keyframes' scans well enough (else the odometry factor stands alone);
-  3. iSAM2 update;
+  3. PCM over the loop candidates verified since the previous keyframe; iSAM2 update (with
+     the loop factors PCM accepted);
   4. loop-closure candidates: keyframes within the search radius; the new keyframe's recent
      scans matched to the old one's neighbourhood by sampled search and ICP (with the heading
      as a prior), kept when they overlap enough, when ICP restarted around the match returns
-     to it and when no rival alignment within the estimate's uncertainty fits as well; accepted
-     by PCM;
+     to it and when no rival alignment within the estimate's uncertainty fits as well. This
+     verification runs one stage per tick until the next keyframe (which finishes it if the
+     ticks did not), so that no tick carries a whole loop search;
   5. the occupancy submap of the keyframe; submaps of keyframes the optimiser moved move along.
 
 From a prior (`load_prior`, a mission): the prior's keyframes, scans and factors come first (the
@@ -27,7 +30,7 @@ from __future__ import annotations
 
 import math
 import time
-from collections.abc import Sequence
+from collections.abc import Generator, Sequence
 from dataclasses import dataclass, field
 
 import gtsam
@@ -87,6 +90,9 @@ class Slam:
         self.rejected = 0
         self.icp_accepted = 0
         self.marginals: dict[int, np.ndarray] = {}
+        self.loop_jobs: list[Generator[None, None, LoopCandidate | None]] = []
+        self._verified: list[LoopCandidate] = []  # by the queued jobs, for the next PCM
+        self._ambiguous = 0  # ... and the matches they found ambiguous
         self._odo_cov = np.diag(np.square(cfg.odometry_sigmas))
         self.first_key = 0  # keyframes before it come from the prior
 
@@ -166,6 +172,14 @@ class Slam:
         key = len(self.keyframes)
         points, free, hits = self._gather(dr)
         kf = Keyframe(key, stamp_ns, dr, points, free, hits)
+        # the previous keyframe's loop verification, if the ticks since did not finish it
+        while self._loop_slice():
+            pass
+        # what it found counts from here, however the ticks divided the work
+        self.candidates += self._verified
+        self.rejected += self._ambiguous
+        self._verified, self._ambiguous = [], 0
+        closed = key > self.first_key and self._pcm(key - 1)
         self.keyframes.append(kf)
         if key == self.first_key:
             self.backend.add_keyframe(key, dr)
@@ -185,15 +199,16 @@ class Slam:
             self.backend.add(Factor(kind="prior", keys=(key,), measurement=_pose(dr),
                                     covariance=_cov9(np.diag([big, big,
                                                               cfg.heading_sigma_rad**2]))))
-        self.backend.update()
-        if self._loop_closures(key):
+        if closed:
             self.backend.update(extra_iterations=2)
             self._refresh_marginals(0)
         else:
+            self.backend.update()
             # a keyframe joined by odometry (and ICP) changes the marginals of its recent
             # predecessors only: information reaches back along the chain through the
             # odometry's noise and fades within a few keyframes
             self._refresh_marginals(key - cfg.marginals_recent)
+        self._start_loop_search(key)
         return kf
 
     def _refresh_marginals(self, first: int) -> None:
@@ -219,7 +234,11 @@ class Slam:
                                     covariance=_cov9(self._match_cov(source, target, match,
                                                                      normals, tree))))
 
-    def _loop_closures(self, key: int) -> bool:
+    def _start_loop_search(self, key: int) -> None:
+        """Queue the verification of the new keyframe's loop candidates. It runs a stage per
+        tick (`_loop_slice`) while the vehicle drives to the next keyframe, where PCM accepts
+        or rejects what it found: no tick carries a whole loop search, and as the graph does
+        not change between keyframes the stages see what they would have seen at once."""
         cfg = self.cfg
         here = self.backend.pose(key)
         first = max(self.first_key, key - cfg.loop_source_keyframes)
@@ -235,12 +254,23 @@ class Slam:
             for dist, j in near[: cfg.loop_candidates]:
                 if dist > cfg.loop_search_radius_m:
                     break
-                cand = self._match_loop(key, j, source)
-                if cand is not None:
-                    self.candidates.append(cand)
-        return self._pcm(key)
+                self.loop_jobs.append(self._match_loop(key, j, source))
 
-    def _match_loop(self, key: int, j: int, source: np.ndarray) -> LoopCandidate | None:
+    def _loop_slice(self) -> bool:
+        """One stage of the queued loop verification; False when nothing is queued."""
+        if not self.loop_jobs:
+            return False
+        try:
+            next(self.loop_jobs[0])
+        except StopIteration as done:
+            self.loop_jobs.pop(0)
+            if done.value is not None:
+                self._verified.append(done.value)
+        return True
+
+    def _match_loop(self, key: int, j: int, source: np.ndarray
+                    ) -> Generator[None, None, LoopCandidate | None]:
+        """Verify one loop candidate, yielding between its stages."""
         cfg = self.cfg
         old = self.backend.pose(j)
         span = cfg.loop_submap_keyframes
@@ -261,7 +291,9 @@ class Slam:
             source, target, guess, half_m, cfg.loop_search_step_m,
             math.radians(cfg.loop_search_deg), math.radians(cfg.loop_search_step_deg),
             cfg.loop_inlier_m)
+        yield
         normals, tree = registration.line_normals(target, cfg.normal_neighbors), cKDTree(target)
+        yield
         # the relative heading as a prior: weight = (point variance x inflation) / heading var
         weight = (cfg.loop_point_sigma_m**2 * cfg.loop_covariance_inflation
                   / math.radians(cfg.loop_heading_sigma_deg) ** 2)
@@ -285,18 +317,22 @@ class Slam:
             return None
         # repeatability: from starts around the match, ICP must come back to it (an arc of a
         # pen, a lone wall: where ICP ends depends on where it starts)
-        if not registration.restarts_agree(align, match.pose, cfg.loop_restart_m,
+        for restart in registration.restart_poses(match.pose, cfg.loop_restart_m):
+            yield
+            if not registration.returns_to(align(restart).pose, match.pose,
                                            cfg.loop_max_spread_m):
-            self.rejected += 1
-            return None
+                self._ambiguous += 1
+                return None
+        yield
         # uniqueness: within the region the prior allows (3 sigma), no rival alignment as good
         # (repeated structure: only the prior picks between the piles of a trestle)
         rival_m = float(np.clip(three_sigma, cfg.loop_search_m, cfg.loop_rival_max_m))
         if registration.rival_ratio(source, target, match.pose, rival_m, cfg.loop_search_step_m,
                                     cfg.loop_refine_distance_m,
                                     cfg.loop_rival_exclude_m) > cfg.loop_max_rival_ratio:
-            self.rejected += 1
+            self._ambiguous += 1
             return None
+        yield
         return LoopCandidate(key, j, gtsam.Pose2(*match.pose),
                              self._match_cov(source, target, match, normals, tree), key)
 
@@ -378,6 +414,7 @@ class Slam:
 
     def step(self, t_ns: int, inbox: Sequence[Envelope]) -> list[Envelope]:
         out: list[Envelope] = []
+        keyframes = len(self.keyframes)
         for env in inbox:
             if env.topic == topics.DVL:
                 m = env.decode()
@@ -387,6 +424,11 @@ class Slam:
                 self.dr.on_imu(m.yaw_rad, m.yaw_rate_radps)
             elif env.topic == topics.SONAR:
                 self._on_sonar(env, out)
+        if len(self.keyframes) == keyframes:
+            wall0 = time.perf_counter()
+            if self._loop_slice():
+                out.append(Envelope.wrap(topics.timing(self.name), t_ns,
+                                         Timing(name="loop", wall_s=time.perf_counter() - wall0)))
         estimate = self._pose_estimate()
         if estimate is not None:
             out.append(Envelope.wrap(topics.SLAM_POSE, t_ns, estimate))

@@ -189,12 +189,21 @@ def restarts_agree(align: Callable[[tuple[float, float, float]], Match],
     `distance_m` away along +-x and +-y. A match of a lone wall or of one arc of a round pen
     has a family of equally good answers, and where ICP ends in it depends on where it started:
     such a match measures nothing along that family, however well it fits."""
+    return all(returns_to(align(start).pose, pose, max_spread_m)
+               for start in restart_poses(pose, distance_m))
+
+
+def restart_poses(pose: tuple[float, float, float], distance_m: float
+                  ) -> list[tuple[float, float, float]]:
+    """The starts of the repeatability test: `pose` moved `distance_m` along +-x and +-y."""
     x, y, th = pose
-    for dx, dy in ((distance_m, 0.0), (-distance_m, 0.0), (0.0, distance_m), (0.0, -distance_m)):
-        other = align((x + dx, y + dy, th)).pose
-        if math.hypot(other[0] - x, other[1] - y) > max_spread_m:
-            return False
-    return True
+    return [(x + dx, y + dy, th) for dx, dy in ((distance_m, 0.0), (-distance_m, 0.0),
+                                                (0.0, distance_m), (0.0, -distance_m))]
+
+
+def returns_to(other: tuple[float, float, float], pose: tuple[float, float, float],
+               max_spread_m: float) -> bool:
+    return math.hypot(other[0] - pose[0], other[1] - pose[1]) <= max_spread_m
 
 
 def match_covariance(source: np.ndarray, target: np.ndarray, match: Match,
