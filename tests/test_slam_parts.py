@@ -204,13 +204,16 @@ def test_a_graph_message_rebuilds_the_identical_gtsam_graph():
         assert optimised.atPose2(X(k)).equals(backend.pose(k), 1e-3)
 
 
-def test_moving_submaps_gives_the_map_of_placing_them_at_the_new_poses():
+@pytest.mark.parametrize("stay", [(0,), (0, 2)], ids=["most-move", "few-move"])
+def test_moving_submaps_gives_the_map_of_placing_them_at_the_new_poses(stay):
+    # most submaps moving: the grid is laid afresh; few: each moved one is taken back and added
     from vmnav.services.slam.occupancy import DeformableOccupancy
 
     rng = np.random.default_rng(4)
     submaps = {k: (rng.uniform(0, 20, (300, 2)), rng.uniform(0, 20, (60, 2))) for k in range(3)}
     old = {0: (10.0, 10.0, 0.0), 1: (14.0, 11.0, 0.3), 2: (18.0, 12.0, 0.6)}
     new = {0: (10.0, 10.0, 0.0), 1: (14.5, 10.2, 0.35), 2: (19.0, 11.0, 0.7)}
+    new = {k: old[k] if k in stay else p for k, p in new.items()}
 
     def grid():
         return DeformableOccupancy((0.0, 0.0, 50.0, 50.0), 0.2, 0.85, 0.4, 5.0)
@@ -219,7 +222,39 @@ def test_moving_submaps_gives_the_map_of_placing_them_at_the_new_poses():
     for k, (free, hits) in submaps.items():
         moved.add(k, old[k], free, hits)
         fresh.add(k, new[k], free, hits)
-    assert moved.move(new, 0.1, math.radians(0.5)) == 2  # keyframe 0 stayed
+    assert moved.move(new, 0.1, math.radians(0.5)) == 3 - len(stay)
     np.testing.assert_allclose(moved.log_odds, fresh.log_odds, atol=1e-5)
     # cells only the old placements saw stay observed: `seen` is a superset
     assert (moved.seen >= fresh.seen).all() and (moved.seen != fresh.seen).any()
+
+
+def test_a_submap_votes_once_per_cell_and_a_hit_outweighs_free():
+    from vmnav.services.slam.occupancy import DeformableOccupancy
+
+    rng = np.random.default_rng(5)
+    # points dense enough that many share a cell, hits among the free space and off the grid
+    free = rng.uniform(-5, 25, (4000, 2))
+    hits = np.vstack([free[:50] + 0.01, rng.uniform(-5, 25, (200, 2))])
+    pose = (30.0, 2.0, 0.7)
+    occ = DeformableOccupancy((0.0, 0.0, 40.0, 30.0), 0.2, 0.85, 0.4, 5.0)
+    occ.add(0, pose, free, hits)
+    free_t, hits_t = occ.submaps[0]  # what the map keeps: one point per local cell
+
+    def cells(points):
+        world = registration.transform(points.astype(float), pose)
+        ij = np.floor((world - occ.origin) / occ.res).astype(int)[:, ::-1]
+        ok = (ij >= 0).all(axis=1) & (ij[:, 0] < occ.shape[0]) & (ij[:, 1] < occ.shape[1])
+        return set(map(tuple, ij[ok]))
+
+    hit_cells, free_cells = cells(hits_t), cells(free_t)
+    expected = np.zeros(occ.shape, np.float32)
+    for cell in free_cells - hit_cells:
+        expected[cell] = -0.4
+    for cell in hit_cells:
+        expected[cell] = 0.85
+    assert len(free_cells & hit_cells) > 20 and len(free_cells) < len(free_t)
+    np.testing.assert_array_equal(occ.seen, expected != 0)
+    np.testing.assert_allclose(occ.log_odds, expected, atol=1e-6)
+    occ.move({0: (29.0, 3.0, 0.9)}, 0.1, 0.01)
+    occ.move({0: pose}, 0.1, 0.01)  # and back: every vote taken back exactly once
+    np.testing.assert_allclose(occ.log_odds, expected, atol=1e-5)

@@ -11,9 +11,44 @@ from __future__ import annotations
 
 import math
 
+import numba
 import numpy as np
 
 from vmnav.shared.messages import OccupancyGrid
+
+
+@numba.njit(cache=True, nogil=True)
+def _place_kernel(log_odds: np.ndarray, seen: np.ndarray, mark: np.ndarray, rows: int, cols: int,
+                  pose: np.ndarray, origin: np.ndarray, res: float, free: np.ndarray,
+                  hits: np.ndarray, hit: float, miss: float, sign: float) -> None:
+    """Add one submap's votes to the flat grid: each cell it covers once, hit over free.
+
+    `mark` is a zeroed int8 scratch grid, left zeroed. One pass over the points in compiled
+    code: a loop closure moves hundreds of submaps of ~20k points each, and the same steps in
+    numpy took ~0.8 ms per placement."""
+    c, s = math.cos(pose[2]), math.sin(pose[2])
+    tx, ty, ox, oy = pose[0], pose[1], origin[0], origin[1]
+    votes = (np.float32(sign * hit), np.float32(-sign * miss))
+    cells = np.empty(len(free) + len(hits), np.int64)
+    n = 0
+    for points, vote in ((hits, 2), (free, 1)):
+        for k in range(len(points)):
+            px, py = float(points[k, 0]), float(points[k, 1])
+            i = int(math.floor((px * s + py * c + ty - oy) / res))
+            j = int(math.floor((px * c - py * s + tx - ox) / res))
+            if i < 0 or i >= rows or j < 0 or j >= cols:
+                continue
+            cell = i * cols + j
+            if mark[cell] == 0:
+                mark[cell] = vote
+                cells[n] = cell
+                n += 1
+    for k in range(n):
+        cell = cells[k]
+        log_odds[cell] += votes[0] if mark[cell] == 2 else votes[1]
+        mark[cell] = 0
+        if sign > 0:
+            seen[cell] = True
 
 
 class DeformableOccupancy:
@@ -56,36 +91,16 @@ class DeformableOccupancy:
         self.log_odds += self.base_log_odds
         self.seen |= self.base_seen
 
-    def _cells(self, pose: tuple[float, float, float], local: np.ndarray) -> np.ndarray:
-        """Flat grid indices of local points placed at `pose` (inside the grid; may repeat)."""
-        c, s = math.cos(pose[2]), math.sin(pose[2])
-        world = local @ np.array([[c, s], [-s, c]], dtype=np.float32) + np.array(
-            pose[:2], dtype=np.float32)
-        ij = np.floor((world - self.origin) / self.res).astype(np.int64)[:, ::-1]  # (row, col)
-        ok = (ij[:, 0] >= 0) & (ij[:, 0] < self.shape[0]) & (ij[:, 1] >= 0) & (
-            ij[:, 1] < self.shape[1])
-        return ij[ok, 0] * self.shape[1] + ij[ok, 1]
-
     def _place(self, pose: tuple[float, float, float], free: np.ndarray, hits: np.ndarray,
                sign: float = 1.0) -> None:
         """Add a submap's votes at `pose` (sign -1: take them back; log-odds add up, so a
         submap moves exactly by taking it back at its old pose and adding it at its new one).
 
-        A submap votes once per cell, and a cell it both saw free and hit counts as hit: the
-        cells are marked in a scratch grid (hit over free), and a fancy-indexed update applies
-        once per index however often it repeats, so no sorting is needed."""
-        free_cells = self._cells(pose, free)
-        hit_cells = self._cells(pose, hits)
-        mark = self._scratch
-        mark[free_cells] = 1
-        mark[hit_cells] = 2
-        touched = np.concatenate([free_cells, hit_cells])
-        delta = np.where(mark[touched] == 2, self.hit, -self.miss).astype(np.float32)
-        grid = self.log_odds.reshape(-1)
-        grid[touched] += sign * delta
-        mark[touched] = 0
-        if sign > 0:
-            self.seen.reshape(-1)[touched] = True
+        A submap votes once per cell, and a cell it both saw free and hit counts as hit."""
+        _place_kernel(self.log_odds.reshape(-1), self.seen.reshape(-1), self._scratch,
+                      self.shape[0], self.shape[1], np.asarray(pose, dtype=np.float64),
+                      self.origin.astype(np.float64), float(self.res), free, hits,
+                      float(self.hit), float(self.miss), float(sign))
 
     def add(self, key: int, pose: tuple[float, float, float], free: np.ndarray,
             hits: np.ndarray) -> None:
@@ -108,21 +123,29 @@ class DeformableOccupancy:
              tolerance_rad: float) -> int:
         """Move the submaps whose keyframes moved more than the tolerances since they were
         placed (far cheaper than placing every submap again when a loop closure moves a part of
-        the trajectory); returns how many moved. Cells that only the moved submaps saw keep
-        their `seen` mark."""
-        moved = 0
+        the trajectory); returns how many moved. When most of them move, the grid is laid
+        afresh instead (one placement per submap rather than two per moved one). Cells that
+        only the moved submaps saw keep their `seen` mark."""
+        moving = []
         for key in sorted(self.submaps):
             old, new = self.placed[key], poses[key]
             turn = abs((new[2] - old[2] + math.pi) % (2 * math.pi) - math.pi)
             # a turn moves the far end of a 30 m scan by range x angle
-            if math.hypot(new[0] - old[0], new[1] - old[1]) + 30.0 * turn <= tolerance_m and (
-                    turn <= tolerance_rad):
-                continue
-            self._place(old, *self.submaps[key], sign=-1.0)
-            self._place(new, *self.submaps[key])
-            self.placed[key] = new
-            moved += 1
-        return moved
+            if math.hypot(new[0] - old[0], new[1] - old[1]) + 30.0 * turn > tolerance_m or (
+                    turn > tolerance_rad):
+                moving.append(key)
+        if 2 * len(moving) > len(self.submaps):
+            self.log_odds[:] = self.base_log_odds
+            for key in moving:
+                self.placed[key] = poses[key]
+            for key in sorted(self.submaps):
+                self._place(self.placed[key], *self.submaps[key])
+            return len(moving)
+        for key in moving:
+            self._place(self.placed[key], *self.submaps[key], sign=-1.0)
+            self._place(poses[key], *self.submaps[key])
+            self.placed[key] = poses[key]
+        return len(moving)
 
     def message(self, stamp_ns: int) -> OccupancyGrid:
         """The observed part of the grid, as occupancy percent (-1: never observed)."""
