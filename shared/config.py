@@ -220,7 +220,9 @@ class SlamConfig(_Section):
     icp_max_correction_deg: float = Field(8.0, gt=0)
     loop_search_radius_m: float = Field(15.0, gt=0)
     loop_min_separation: int = Field(15, ge=1, description="keyframes between loop ends")
-    loop_candidates: int = Field(2, ge=1, description="closest candidates tried per keyframe")
+    loop_candidates: int = Field(2, ge=1, description="closest candidates tried per keyframe, "
+                                 "each more than loop_submap_keyframes from the others (a "
+                                 "neighbour's target is nearly the same submap)")
     loop_max_heading_deg: float = Field(60.0, gt=0, description="candidates only from "
                                         "similar headings")
     loop_submap_keyframes: int = Field(5, ge=0, description="old keyframes each side in the "

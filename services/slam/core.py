@@ -251,10 +251,15 @@ class Slam:
                 # a forward-looking sonar sees the same faces only from similar headings
                 if abs(self.backend.pose(j).between(here).theta()) <= max_turn
             )
-            for dist, j in near[: cfg.loop_candidates]:
-                if dist > cfg.loop_search_radius_m:
+            chosen: list[int] = []
+            for dist, j in near:
+                if dist > cfg.loop_search_radius_m or len(chosen) == cfg.loop_candidates:
                     break
-                self.loop_jobs.append(self._match_loop(key, j, source))
+                # a neighbour of a chosen old keyframe has nearly the same target submap: the
+                # same evidence again, for the same price
+                if all(abs(j - c) > cfg.loop_submap_keyframes for c in chosen):
+                    chosen.append(j)
+                    self.loop_jobs.append(self._match_loop(key, j, source))
 
     def _loop_slice(self) -> bool:
         """One stage of the queued loop verification; False when nothing is queued."""
