@@ -15,6 +15,7 @@ import time
 from pathlib import Path
 from typing import Any
 
+from rich import box
 from rich.console import Console
 from rich.table import Table
 
@@ -289,15 +290,17 @@ def bench_slam(world: str, laps: int, console: Console) -> dict[str, Any]:
     ms = np.array(times) * 1e3
     map_ms = np.array(map_times) * 1e3
     results: dict[str, Any] = {"world": world, "laps": laps, "keyframes": len(ms)}
-    table = Table("keyframes", "update median ms", "update p99 ms", "loop stage p99 ms",
-                  "update + its loop stages median ms", "... p99 ms", "map + messages median ms",
-                  "map + messages p99 ms",
-                  title=f"vmnav bench slam ({world}): keyframe update = registration + iSAM2 + "
-                  "marginals (+ PCM of the loops verified since the last keyframe); loop stages "
-                  "= the loop search, one stage per tick between keyframes")
+    table = Table("at", "update med", "update p99", "stage p99", "+stages med",
+                  "+stages p99", "map med", "map p99", box=box.SIMPLE_HEAD,
+                  title=f"vmnav bench slam ({world}): ms, around N keyframes",
+                  caption="update: registration + iSAM2 + marginals + PCM of the loops verified "
+                  "since the last keyframe; stage: one stage of loop verification (one per tick "
+                  "between keyframes); +stages: a keyframe's update and its stages together; "
+                  "map: occupancy update and messages")
+    missing: list[str] = []
     for at in (100, 500, 1000):
         if len(ms) < at:
-            table.add_row(str(at), "not reached", f"({len(ms)} keyframes)", "", "", "", "", "")
+            missing.append(str(at))
             continue
         span = slice(max(0, at - 25), at + 25)
         window, mwin = ms[span], map_ms[span]
@@ -312,10 +315,15 @@ def bench_slam(world: str, laps: int, console: Console) -> dict[str, Any]:
                "map_median_ms": float(np.median(mwin)),
                "map_p99_ms": float(np.percentile(mwin, 99))}
         results[f"at_{at}"] = row
-        table.add_row(str(at), *(f"{row[k]:.1f}" for k in (
+        table.add_row(str(at), *("-" if k == "loop_stage_p99_ms" and not row[k]
+                                 else f"{row[k]:.1f}" for k in (
             "median_ms", "p99_ms", "loop_stage_p99_ms", "with_loop_median_ms",
             "with_loop_p99_ms", "map_median_ms", "map_p99_ms")))
-    Console().print(table)
+    if table.row_count:
+        Console().print(table)
+    if missing:
+        console.print(f"{', '.join(missing)} keyframes: not reached ({len(ms)} keyframes; "
+                      "more --laps)")
     return results
 
 
