@@ -317,7 +317,7 @@ class Slam:
                                     heading_prior=(guess[2], w), normals=normals, tree=tree)
 
         match = align(start, source)
-        match = registration.score(source, target, match.pose, cfg.icp_max_distance_m)
+        match = registration.score(source, target, match.pose, cfg.icp_max_distance_m, tree)
         if match.fitness < cfg.loop_min_fitness or match.inliers < cfg.loop_min_points:
             return None
         # repeatability: from starts around the match, ICP must come back to it (an arc of a

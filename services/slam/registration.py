@@ -37,10 +37,13 @@ def transform(points: np.ndarray, pose: tuple[float, float, float]) -> np.ndarra
 
 
 def score(source: np.ndarray, target: np.ndarray, pose: tuple[float, float, float],
-          max_distance_m: float) -> Match:
+          max_distance_m: float, tree: cKDTree | None = None) -> Match:
+    """The match at `pose`: the share of source points within `max_distance_m` of the target,
+    and their RMS distance (`tree`: the target's cKDTree, when the caller has one)."""
     if len(source) == 0 or len(target) == 0:
         return Match(pose, 0.0, math.inf, 0)
-    d, _ = cKDTree(target).query(transform(source, pose), distance_upper_bound=max_distance_m)
+    tree = cKDTree(target) if tree is None else tree
+    d, _ = tree.query(transform(source, pose), distance_upper_bound=max_distance_m)
     ok = np.isfinite(d)
     rmse = float(np.sqrt(np.mean(d[ok] ** 2))) if ok.any() else math.inf
     return Match(pose, float(ok.mean()), rmse, int(ok.sum()))
@@ -109,7 +112,7 @@ def icp(source: np.ndarray, target: np.ndarray, guess: tuple[float, float, float
         if np.hypot(step[0], step[1]) < 1e-4 and abs(step[2]) < 1e-5:
             break
     pose[2] = math.atan2(math.sin(pose[2]), math.cos(pose[2]))
-    return score(source, target, tuple(float(v) for v in pose), max_distance_m)
+    return score(source, target, tuple(float(v) for v in pose), max_distance_m, tree)
 
 
 def _near_target(target: np.ndarray, reach_m: float,
