@@ -172,14 +172,7 @@ class Slam:
         key = len(self.keyframes)
         points, free, hits = self._gather(dr)
         kf = Keyframe(key, stamp_ns, dr, points, free, hits)
-        # the previous keyframe's loop verification, if the ticks since did not finish it
-        while self._loop_slice():
-            pass
-        # what it found counts from here, however the ticks divided the work
-        self.candidates += self._verified
-        self.rejected += self._ambiguous
-        self._verified, self._ambiguous = [], 0
-        closed = key > self.first_key and self._pcm(key - 1)
+        closed = key > self.first_key and self._finish_loop_search(key - 1)
         self.keyframes.append(kf)
         if key == self.first_key:
             self.backend.add_keyframe(key, dr)
@@ -260,6 +253,17 @@ class Slam:
                 if all(abs(j - c) > cfg.loop_submap_keyframes for c in chosen):
                     chosen.append(j)
                     self.loop_jobs.append(self._match_loop(key, j, source))
+
+    def _finish_loop_search(self, key: int) -> bool:
+        """Run what is left of keyframe `key`'s loop verification, then PCM over what it found;
+        whether loop factors were added."""
+        while self._loop_slice():
+            pass
+        # what it found counts from here, however the ticks divided the work
+        self.candidates += self._verified
+        self.rejected += self._ambiguous
+        self._verified, self._ambiguous = [], 0
+        return self._pcm(key)
 
     def _loop_slice(self) -> bool:
         """One stage of the queued loop verification; False when nothing is queued."""

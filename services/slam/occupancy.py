@@ -55,7 +55,7 @@ class DeformableOccupancy:
     def __init__(self, bounds_m: tuple[float, float, float, float], resolution_m: float,
                  hit: float, miss: float, clamp: float) -> None:
         x0, y0, x1, y1 = bounds_m
-        self.origin = np.array([x0, y0])
+        self.origin = np.array([x0, y0], dtype=np.float64)
         self.res = resolution_m
         self.shape = (int(math.ceil((y1 - y0) / resolution_m)),
                       int(math.ceil((x1 - x0) / resolution_m)))
@@ -99,7 +99,7 @@ class DeformableOccupancy:
         A submap votes once per cell, and a cell it both saw free and hit counts as hit."""
         _place_kernel(self.log_odds.reshape(-1), self.seen.reshape(-1), self._scratch,
                       self.shape[0], self.shape[1], np.asarray(pose, dtype=np.float64),
-                      self.origin.astype(np.float64), float(self.res), free, hits,
+                      self.origin, float(self.res), free, hits,
                       float(self.hit), float(self.miss), float(sign))
 
     def add(self, key: int, pose: tuple[float, float, float], free: np.ndarray,
