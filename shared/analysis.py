@@ -8,6 +8,7 @@ from __future__ import annotations
 import json
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 from shapely.geometry import LineString, Point
@@ -37,6 +38,7 @@ class RunData:
     imu: np.ndarray  # (N, 3): stamp_ns, yaw, yaw_rate
     sonar_poses: np.ndarray  # (N, 3): truth x, y, yaw at each sonar image
     collided: bool
+    estimate_cov: np.ndarray | None = None  # (N, 3, 3) slam/pose covariance, map frame
 
 
 def recorded_config(path: Path) -> VmnavConfig | None:
@@ -45,7 +47,7 @@ def recorded_config(path: Path) -> VmnavConfig | None:
 
 
 def load_run(path: Path, allow_truncated: bool = False) -> RunData:
-    truth, est, dvl, imu, sonar_t = [], [], [], [], []
+    truth, est, est_cov, dvl, imu, sonar_t = [], [], [], [], [], []
     collided = False
     for env in iter_envelopes(path, allow_truncated):
         if env.topic == topics.SIM_TRUTH:
@@ -55,6 +57,7 @@ def load_run(path: Path, allow_truncated: bool = False) -> RunData:
         elif env.topic == topics.SLAM_POSE:
             m = json.loads(env.payload)
             est.append((env.stamp_ns, m["x_m"], m["y_m"], m["yaw_rad"]))
+            est_cov.append(m["covariance"])
         elif env.topic == topics.DVL:
             m = json.loads(env.payload)
             dvl.append((env.stamp_ns, m["u_mps"], m["v_mps"]))
@@ -75,7 +78,8 @@ def load_run(path: Path, allow_truncated: bool = False) -> RunData:
         poses = np.column_stack([t.xy[idx], t.yaw[idx]])
     return RunData(recorded_config(path), t, track(est) if est else None,
                    np.array(dvl, dtype=float).reshape(-1, 3),
-                   np.array(imu, dtype=float).reshape(-1, 3), poses, collided)
+                   np.array(imu, dtype=float).reshape(-1, 3), poses, collided,
+                   np.array(est_cov, dtype=float).reshape(-1, 3, 3) if est else None)
 
 
 def dead_reckoning(dvl: np.ndarray, imu: np.ndarray, start_xy: np.ndarray) -> np.ndarray:
@@ -121,8 +125,9 @@ class SlamReport:
     slam_rmse_m: float  # the online estimate (slam/pose), what guidance steered on
     graph_rmse_m: float  # the final, smoothed keyframe poses: what a mission loads as its prior
     dead_reckoning_rmse_m: float
-    worst_loop_error_m: float  # accepted loop measurement against the truth
-    mean_nees: float  # keyframe positions, 2-DOF (expected value 2)
+    worst_loop_error_m: float  # accepted loop measurement against the truth (along what it fixes)
+    mean_nees: float  # final graph's keyframe positions, 2-DOF (expected value 2)
+    online_nees: float  # slam/pose positions against the truth, 2-DOF (expected value 2)
 
     def to_json(self) -> dict[str, float]:
         return {k: (round(v, 4) if isinstance(v, float) else v) for k, v in self.__dict__.items()}
@@ -164,8 +169,7 @@ def slam_report(path: Path, allow_truncated: bool = False) -> SlamReport:
     for f in graph.factors:
         if f.kind == "loop":
             j, i = key_index[f.keys[0]], key_index[f.keys[1]]
-            true_rel = _relative(truth_kf[j], truth_kf[i])
-            worst = max(worst, float(np.hypot(*(np.array(f.measurement[:2]) - true_rel[:2]))))
+            worst = max(worst, loop_error_m(f, truth_kf[j], truth_kf[i]))
     nees = []
     for pose, cov, truth in zip(graph.poses, graph.covariances, truth_kf, strict=True):
         c = np.reshape(cov, (3, 3))
@@ -174,6 +178,10 @@ def slam_report(path: Path, allow_truncated: bool = False) -> SlamReport:
         pos_cov = R @ c[:2, :2] @ R.T  # GTSAM's body frame to map
         e = np.array(pose[:2]) - truth[:2]
         nees.append(float(e @ np.linalg.solve(pos_cov, e)))
+    online = []
+    for xy, cov, truth in zip(est.xy, run.estimate_cov, truth_at_est, strict=True):
+        e = xy - truth[:2]
+        online.append(float(e @ np.linalg.solve(cov[:2, :2], e)))
     kinds = [f.kind for f in graph.factors]
     kf_err = np.array(graph.poses)[:, :2] - truth_kf[:, :2]
     return SlamReport(
@@ -182,7 +190,22 @@ def slam_report(path: Path, allow_truncated: bool = False) -> SlamReport:
         loops_rejected=graph.loops_rejected, slam_rmse_m=slam_rmse,
         graph_rmse_m=float(np.sqrt(np.mean(np.sum(kf_err**2, axis=1)))),
         dead_reckoning_rmse_m=dr_rmse, worst_loop_error_m=worst,
-        mean_nees=float(np.mean(nees)) if nees else float("nan"))
+        mean_nees=float(np.mean(nees)) if nees else float("nan"),
+        online_nees=float(np.mean(online)) if online else float("nan"))
+
+
+def loop_error_m(f: Any, truth_j: np.ndarray, truth_i: np.ndarray,
+                 free_sigma_m: float = 10.0) -> float:
+    """How far a loop factor's measurement lies from the true relative pose, along the
+    directions it measures: a match of a straight wall fixes only the offset across it, and its
+    factor's sigma along the wall (> `free_sigma_m`) says it measures nothing there."""
+    import gtsam
+
+    true = gtsam.Pose2(*_relative(truth_j, truth_i))
+    err = gtsam.Pose2.Logmap(true.between(gtsam.Pose2(*f.measurement)))[:2]
+    vals, vecs = np.linalg.eigh(np.reshape(f.covariance, (3, 3))[:2, :2])
+    fixed = vecs[:, vals < free_sigma_m**2]
+    return float(np.linalg.norm(fixed.T @ err))
 
 
 @dataclass

@@ -206,9 +206,11 @@ class SlamConfig(_Section):
         (0.3, 0.3, 0.02), description="m, m, rad. Bruce publishes (0.1, 0.1, 0.01); on vmnav's "
         "simulated sonar, sequential ICP errs by 0.15-0.35 m (median) per keyframe, and a "
         "tighter noise lets that error override the much better DVL odometry")
-    heading_sigma_rad: float = Field(0.05, ge=0, description="absolute heading factor per "
-                                     "keyframe from the IMU (its bias is slow, so this is "
-                                     "inflated well past the white noise); 0: none")
+    heading_sigma_rad: float = Field(0.0, ge=0, description="absolute heading factor per "
+                                     "keyframe from the IMU, rad; 0 (default): none, the "
+                                     "paper's model (prior, odometry, ICP and loop factors "
+                                     "only). Its bias is slow, so a value must be inflated "
+                                     "well past the white noise (e.g. 0.05)")
     sequential_keyframes: int = Field(3, ge=1, description="match against the previous few")
     icp_max_distance_m: float = Field(1.5, gt=0, description="correspondence distance")
     normal_neighbors: int = Field(20, ge=3, description="points in each target point's "
@@ -218,7 +220,11 @@ class SlamConfig(_Section):
     icp_max_correction_m: float = Field(0.3, gt=0, description="reject matches farther off "
                                         "the dead-reckoned guess")
     icp_max_correction_deg: float = Field(8.0, gt=0)
-    loop_search_radius_m: float = Field(15.0, gt=0)
+    loop_search_radius_m: float = Field(15.0, gt=0, description="old keyframes whose estimate "
+                                        "lies this close, plus loop_gate_sigmas of the two "
+                                        "marginals, are loop candidates")
+    loop_gate_sigmas: float = Field(5.0, ge=0, description="Bruce: candidates within 5 sigma "
+                                    "of the position marginals beyond the search radius")
     loop_min_separation: int = Field(15, ge=1, description="keyframes between loop ends")
     loop_candidates: int = Field(2, ge=1, description="closest candidates tried per keyframe, "
                                  "each more than loop_submap_keyframes from the others (a "
@@ -243,12 +249,19 @@ class SlamConfig(_Section):
     loop_restart_m: float = Field(1.5, gt=0, description="repeatability test: ICP again from "
                                   "the match moved this far along +-x and +-y ...")
     loop_max_spread_m: float = Field(0.3, gt=0, description="... and reject the loop when any "
-                                     "restart ends farther than this from the match "
-                                     "(more than one answer: an ambiguous match)")
+                                     "restart ends farther than this from the match, along "
+                                     "the directions it fixes (more than one answer: an "
+                                     "ambiguous match)")
+    loop_degenerate_ratio: float = Field(0.05, gt=0, lt=1, description="a match fixes only "
+                                         "one direction when the other has less than this "
+                                         "share of its information (a straight wall: the "
+                                         "offset across it, not along it)")
+    loop_free_sigma_m: float = Field(100.0, gt=0, description="sigma of a loop factor along "
+                                     "the direction its match leaves free (no information)")
     loop_search_m: float = Field(4.0, ge=0, description="sampled search half-width at least, m")
-    loop_search_max_m: float = Field(6.0, ge=0, description="... and at most (3 sigma between); "
-                                     "the trestles' piles repeat every 10 m, and a window "
-                                     "that reaches the next pile finds the aliased match")
+    loop_search_max_m: float = Field(12.0, ge=0, description="... and at most (3 sigma "
+                                     "between): wide enough to find a revisit after ~10 m "
+                                     "of drift; the rival test rejects what repeats inside")
     loop_search_step_m: float = Field(0.5, gt=0)
     loop_rival_max_m: float = Field(15.0, ge=0, description="uniqueness test: look for rival "
                                     "alignments as far as 3 sigma of the estimate, at most this")
@@ -265,9 +278,15 @@ class SlamConfig(_Section):
     loop_min_fitness: float = Field(0.75, gt=0, le=1, description="share of the source within "
                                     "icp_max_distance_m of the target after the match")
     loop_min_points: int = Field(40, ge=3)
+    loop_min_same_side: float = Field(0.9, ge=0, le=1, description="share of a loop match's "
+                                      "points whose surface both sensors see from the same "
+                                      "side (opposite faces of a pier: no)")
     loop_covariance_inflation: float = Field(10.0, ge=1, description="match covariances "
                                              "(ICP and loops): sonar points are not "
                                              "independent: inflate the match covariance")
+    loop_spread_over_ticks: bool = Field(True, description="verify loop candidates one stage "
+                                         "per tick until the next keyframe (False: all at the "
+                                         "keyframe; the same result, one slow tick)")
     pcm_chi2: float = Field(11.34, gt=0, description="chi2(0.99, 3), Bruce's PCM threshold")
     pcm_min_clique: int = Field(3, ge=1, description="consistent loops (of distinct new "
                                 "keyframes) needed to accept")

@@ -94,36 +94,29 @@ def test_explore_command_reports_slam_against_truth(tmp_path):
     assert summary["keyframes"] > 5
 
 
-def test_loop_search_spread_over_ticks_finds_what_it_finds_at_once(runs, monkeypatch):
+def test_loop_search_spread_over_ticks_finds_what_it_finds_at_once(runs):
     # SLAM verifies a keyframe's loop candidates one stage per tick until the next keyframe;
     # the graph does not change in between, so running every stage at the keyframe instead
     # must publish the very same graphs, scans and maps
-    from vmnav.services.slam.core import Slam
     from vmnav.shared.offline import rerun
 
     path = runs / "inproc.mcap"
-    # SLAM again on the recorded sensors, searching wider so that the short run has candidates
-    cfg = load_config(run={"max_sim_time_s": 90.0}, mission={"world": POOL},
-                      slam={"loop_search_radius_m": 40.0, "loop_min_separation": 5})
-    ctx = RunContext("t", cfg, ("slam",), None, {})
 
-    def published(envs):
-        outs = [(e.topic, e.payload) for e in envs]
+    def published(spread: bool):
+        # SLAM again on the recorded sensors, searching wider so that the short run has
+        # candidates
+        cfg = load_config(run={"max_sim_time_s": 90.0}, mission={"world": POOL},
+                          slam={"loop_search_radius_m": 40.0, "loop_min_separation": 5,
+                                "loop_spread_over_ticks": spread})
+        outs = [(e.topic, e.payload)
+                for e in rerun(path, "slam", RunContext("t", cfg, ("slam",), None, {}))]
         stages = sum(1 for topic, payload in outs if topic == topics.timing("slam")
                      and json.loads(payload)["name"] == "loop")
         return [o for o in outs if not topics.is_timing(o[0])], stages
 
-    sliced, stages = published(rerun(path, "slam", ctx))
+    sliced, stages = published(True)
     assert stages > 20  # the fixture's route closes its loop: there is work to spread
-    queue = Slam._start_loop_search
-
-    def at_once(self, key):
-        queue(self, key)
-        while self._loop_slice():
-            pass
-
-    monkeypatch.setattr(Slam, "_start_loop_search", at_once)
-    whole, stages = published(rerun(path, "slam", ctx))
+    whole, stages = published(False)
     assert stages == 0
     assert [o for o in whole if o[0] == topics.SLAM_GRAPH] == [
         o for o in sliced if o[0] == topics.SLAM_GRAPH]

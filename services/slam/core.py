@@ -10,14 +10,10 @@ Per keyframe (every `keyframe_distance_m` or `keyframe_angle_deg` of dead-reckon
      reckoning, are its scan;
   2. an odometry factor from dead reckoning, and an ICP factor when the scan matches the previous
      keyframes' scans well enough (else the odometry factor stands alone);
-  3. PCM over the loop candidates verified since the previous keyframe; iSAM2 update (with
-     the loop factors PCM accepted);
-  4. loop-closure candidates: keyframes within the search radius; the new keyframe's recent
-     scans matched to the old one's neighbourhood by sampled search and ICP (with the heading
-     as a prior), kept when they overlap enough, when ICP restarted around the match returns
-     to it and when no rival alignment within the estimate's uncertainty fits as well. This
-     verification runs one stage per tick until the next keyframe (which finishes it if the
-     ticks did not), so that no tick carries a whole loop search;
+  3. the loop closures the `LoopCloser` (services/slam/loops.py) accepts, verified since the
+     previous keyframe; iSAM2 update;
+  4. the new keyframe's loop candidates go to the `LoopCloser`, which verifies them one stage
+     per tick until the next keyframe, so that no tick carries a whole loop search;
   5. the occupancy submap of the keyframe; submaps of keyframes the optimiser moved move along.
 
 From a prior (`load_prior`, a mission): the prior's keyframes, scans and factors come first (the
@@ -30,7 +26,7 @@ from __future__ import annotations
 
 import math
 import time
-from collections.abc import Generator, Sequence
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 
 import gtsam
@@ -40,8 +36,8 @@ from scipy.spatial import cKDTree
 from vmnav.services.slam import features, registration
 from vmnav.services.slam.backend import Backend, world_covariance
 from vmnav.services.slam.ekf import DeadReckoning
+from vmnav.services.slam.loops import LoopCloser
 from vmnav.services.slam.occupancy import DeformableOccupancy
-from vmnav.services.slam.pcm import LoopCandidate, consistent, max_clique
 from vmnav.shared import topics
 from vmnav.shared.bus import Envelope
 from vmnav.shared.config import SlamConfig
@@ -78,21 +74,16 @@ class Slam:
     inputs = (topics.DVL, topics.IMU, topics.SONAR)
 
     def __init__(self, name: str, cfg: SlamConfig, dr: DeadReckoning,
-                 occupancy: DeformableOccupancy) -> None:
+                 occupancy: DeformableOccupancy, loops: LoopCloser) -> None:
         self.name, self.cfg, self.dr, self.occupancy = name, cfg, dr, occupancy
+        self.loops = loops
         self.outputs = (topics.SLAM_POSE, topics.SLAM_GRAPH, topics.SLAM_SCAN,
                         topics.SLAM_OCCUPANCY, topics.timing(name))
         self.backend = Backend()
         self.keyframes: list[Keyframe] = []
         self.pending = Pending()
-        self.candidates: list[LoopCandidate] = []
-        self.accepted: list[LoopCandidate] = []
-        self.rejected = 0
         self.icp_accepted = 0
         self.marginals: dict[int, np.ndarray] = {}
-        self.loop_jobs: list[Generator[None, None, LoopCandidate | None]] = []
-        self._verified: list[LoopCandidate] = []  # by the queued jobs, for the next PCM
-        self._ambiguous = 0  # ... and the matches they found ambiguous
         self._odo_cov = np.diag(np.square(cfg.odometry_sigmas))
         self.first_key = 0  # keyframes before it come from the prior
 
@@ -160,7 +151,7 @@ class Slam:
                                  cfg.outlier_min_neighbors)
         return cleaned, np.vstack(free), np.vstack(hits)
 
-    def _submap(self, keys: range, frame: gtsam.Pose2) -> np.ndarray:
+    def submap(self, keys: range, frame: gtsam.Pose2) -> np.ndarray:
         """Points of keyframes `keys`, in the frame of pose `frame` (current estimates)."""
         parts = [registration.transform(self.keyframes[k].points,
                                         _pose(frame.between(self.backend.pose(k))))
@@ -172,7 +163,7 @@ class Slam:
         key = len(self.keyframes)
         points, free, hits = self._gather(dr)
         kf = Keyframe(key, stamp_ns, dr, points, free, hits)
-        closed = key > self.first_key and self._finish_loop_search(key - 1)
+        loops = self.loops.finish(key - 1, self) if key > self.first_key else []
         self.keyframes.append(kf)
         if key == self.first_key:
             self.backend.add_keyframe(key, dr)
@@ -186,13 +177,18 @@ class Slam:
                                     measurement=_pose(odometry), covariance=_cov9(self._odo_cov)))
             self._sequential_match(key, odometry)
         if cfg.heading_sigma_rad > 0:
-            # the IMU's heading is absolute: without it the graph's heading variance would
-            # random-walk with the odometry's, and every marginal would grow without bound
+            # optional (off in the paper's model): the IMU's heading is absolute; without it
+            # the graph's heading variance random-walks with the odometry's between loops
             big = 1e6
             self.backend.add(Factor(kind="prior", keys=(key,), measurement=_pose(dr),
                                     covariance=_cov9(np.diag([big, big,
                                                               cfg.heading_sigma_rad**2]))))
-        if closed:
+        for loop in loops:
+            self.backend.add(Factor(kind="loop", keys=(loop.j, loop.i),
+                                    measurement=_pose(loop.z),
+                                    covariance=_cov9(loop.covariance),
+                                    robust=cfg.robust_kernel))
+        if loops:
             self.backend.update(extra_iterations=2)
             self._refresh_marginals(0)
         else:
@@ -201,8 +197,20 @@ class Slam:
             # predecessors only: information reaches back along the chain through the
             # odometry's noise and fades within a few keyframes
             self._refresh_marginals(key - cfg.marginals_recent)
-        self._start_loop_search(key)
+        self.loops.propose(key, self)
         return kf
+
+    # -- what loop closure reads (services/slam/loops.py GraphView)
+
+    def pose(self, key: int) -> gtsam.Pose2:
+        return self.backend.pose(key)
+
+    def marginal(self, key: int) -> np.ndarray:
+        return self.marginals.get(key, np.zeros((3, 3)))
+
+    def heading(self, key: int) -> float:
+        # dead reckoning's heading is the IMU's (a prior's keyframes: their smoothed heading)
+        return self.keyframes[key].dr.theta()
 
     def _refresh_marginals(self, first: int) -> None:
         for k in self.keyframes[max(first, 0):]:
@@ -212,7 +220,7 @@ class Slam:
         cfg = self.cfg
         source = self.keyframes[key].points
         first = max(self.first_key, key - cfg.sequential_keyframes)
-        target = self._submap(range(first, key), self.backend.pose(key - 1))
+        target = self.submap(range(first, key), self.backend.pose(key - 1))
         if len(source) < cfg.icp_min_points or len(target) < cfg.icp_min_points:
             return
         normals, tree = registration.line_normals(target, cfg.normal_neighbors), cKDTree(target)
@@ -227,124 +235,6 @@ class Slam:
                                     covariance=_cov9(self._match_cov(source, target, match,
                                                                      normals, tree))))
 
-    def _start_loop_search(self, key: int) -> None:
-        """Queue the verification of the new keyframe's loop candidates. It runs a stage per
-        tick (`_loop_slice`) while the vehicle drives to the next keyframe, where PCM accepts
-        or rejects what it found: no tick carries a whole loop search, and as the graph does
-        not change between keyframes the stages see what they would have seen at once."""
-        cfg = self.cfg
-        here = self.backend.pose(key)
-        first = max(self.first_key, key - cfg.loop_source_keyframes)
-        source = self._submap(range(first, key + 1), here)
-        if len(source) >= cfg.loop_min_points:
-            max_turn = math.radians(cfg.loop_max_heading_deg)
-            near = sorted(
-                (math.hypot(*(self.backend.pose(j).translation() - here.translation())), j)
-                for j in range(0, key - cfg.loop_min_separation + 1)
-                # a forward-looking sonar sees the same faces only from similar headings
-                if abs(self.backend.pose(j).between(here).theta()) <= max_turn
-            )
-            chosen: list[int] = []
-            for dist, j in near:
-                if dist > cfg.loop_search_radius_m or len(chosen) == cfg.loop_candidates:
-                    break
-                # a neighbour of a chosen old keyframe has nearly the same target submap: the
-                # same evidence again, for the same price
-                if all(abs(j - c) > cfg.loop_submap_keyframes for c in chosen):
-                    chosen.append(j)
-                    self.loop_jobs.append(self._match_loop(key, j, source))
-
-    def _finish_loop_search(self, key: int) -> bool:
-        """Run what is left of keyframe `key`'s loop verification, then PCM over what it found;
-        whether loop factors were added."""
-        while self._loop_slice():
-            pass
-        # what it found counts from here, however the ticks divided the work
-        self.candidates += self._verified
-        self.rejected += self._ambiguous
-        self._verified, self._ambiguous = [], 0
-        return self._pcm(key)
-
-    def _loop_slice(self) -> bool:
-        """One stage of the queued loop verification; False when nothing is queued."""
-        if not self.loop_jobs:
-            return False
-        try:
-            next(self.loop_jobs[0])
-        except StopIteration as done:
-            self.loop_jobs.pop(0)
-            if done.value is not None:
-                self._verified.append(done.value)
-        return True
-
-    def _match_loop(self, key: int, j: int, source: np.ndarray
-                    ) -> Generator[None, None, LoopCandidate | None]:
-        """Verify one loop candidate, yielding between its stages."""
-        cfg = self.cfg
-        old = self.backend.pose(j)
-        span = cfg.loop_submap_keyframes
-        # the target submap stays within j's own run (prior or mission)
-        lo, hi = (0, self.first_key) if j < self.first_key else (self.first_key, key)
-        target = self._submap(range(max(lo, j - span), min(hi, key - cfg.loop_min_separation + 1,
-                                                           j + span + 1)), old)
-        if len(target) < cfg.loop_min_points:
-            return None
-        guess = _pose(old.between(self.backend.pose(key)))
-        # search as wide as the two poses' uncertainty says the guess may be off (3 sigma); the
-        # heading is held by the IMU's absolute heading factors, so its window is fixed
-        spread = self.marginals.get(j, np.zeros((3, 3))) + self.marginals.get(
-            key - 1, np.zeros((3, 3)))
-        three_sigma = 3.0 * math.sqrt(max(spread[0, 0], spread[1, 1]))
-        half_m = float(np.clip(three_sigma, cfg.loop_search_m, cfg.loop_search_max_m))
-        start, _ = registration.sampled_search(
-            source, target, guess, half_m, cfg.loop_search_step_m,
-            math.radians(cfg.loop_search_deg), math.radians(cfg.loop_search_step_deg),
-            cfg.loop_inlier_m)
-        yield
-        normals, tree = registration.line_normals(target, cfg.normal_neighbors), cKDTree(target)
-        yield
-        # the relative heading as a prior: weight = (point variance x inflation) / heading var
-        weight = (cfg.loop_point_sigma_m**2 * cfg.loop_covariance_inflation
-                  / math.radians(cfg.loop_heading_sigma_deg) ** 2)
-        thin = registration.thin(source, cfg.loop_coarse_points)
-
-        def align(pose: tuple[float, float, float], refine_with: np.ndarray = thin
-                  ) -> registration.Match:
-            """ICP at the wide correspondence distance on a thinned source, then refined at
-            the tight one (on the full source for the match itself, thinned for restarts).
-            The prior's weight is per point, so it scales with the points used."""
-            w = weight * len(thin) / len(source)
-            m = registration.icp(thin, target, pose, cfg.icp_max_distance_m,
-                                 heading_prior=(guess[2], w), normals=normals, tree=tree)
-            w = weight * len(refine_with) / len(source)
-            return registration.icp(refine_with, target, m.pose, cfg.loop_refine_distance_m,
-                                    heading_prior=(guess[2], w), normals=normals, tree=tree)
-
-        match = align(start, source)
-        match = registration.score(source, target, match.pose, cfg.icp_max_distance_m, tree)
-        if match.fitness < cfg.loop_min_fitness or match.inliers < cfg.loop_min_points:
-            return None
-        # repeatability: from starts around the match, ICP must come back to it (an arc of a
-        # pen, a lone wall: where ICP ends depends on where it starts)
-        for restart in registration.restart_poses(match.pose, cfg.loop_restart_m):
-            yield
-            if not registration.returns_to(align(restart).pose, match.pose,
-                                           cfg.loop_max_spread_m):
-                self._ambiguous += 1
-                return None
-        yield
-        # uniqueness: within the region the prior allows (3 sigma), no rival alignment as good
-        # (repeated structure: only the prior picks between the piles of a trestle)
-        rival_m = float(np.clip(three_sigma, cfg.loop_search_m, cfg.loop_rival_max_m))
-        if registration.rival_ratio(source, target, match.pose, rival_m, cfg.loop_search_step_m,
-                                    cfg.loop_refine_distance_m,
-                                    cfg.loop_rival_exclude_m) > cfg.loop_max_rival_ratio:
-            self._ambiguous += 1
-            return None
-        yield
-        return LoopCandidate(key, j, gtsam.Pose2(*match.pose),
-                             self._match_cov(source, target, match, normals, tree), key)
-
     def _match_cov(self, source: np.ndarray, target: np.ndarray, match: registration.Match,
                    normals: np.ndarray | None = None, tree: cKDTree | None = None) -> np.ndarray:
         """Bruce's ICP noise as the floor, plus the match's own (inflated) covariance, which is
@@ -354,34 +244,6 @@ class Slam:
                                             normal_k=cfg.normal_neighbors, normals=normals,
                                             tree=tree)
         return cov * cfg.loop_covariance_inflation + np.diag(np.square(cfg.icp_sigmas))
-
-    def _pcm(self, key: int) -> bool:
-        """Accept the pending candidates that belong to the largest consistent set."""
-        cfg = self.cfg
-        expired = [c for c in self.candidates if key - c.born > cfg.pcm_window]
-        self.rejected += len(expired)
-        self.candidates = [c for c in self.candidates if key - c.born <= cfg.pcm_window]
-        if not self.candidates:
-            return False
-        pool = self.candidates + self.accepted[-cfg.pcm_window:]
-        n = len(pool)
-        adjacent = np.zeros((n, n), dtype=bool)
-        for a in range(n):
-            for b in range(a + 1, n):
-                ok = consistent(pool[a], pool[b], self.backend.pose, self._odo_cov, cfg.pcm_chi2)
-                adjacent[a, b] = adjacent[b, a] = ok
-        clique = max_clique(n, adjacent)
-        new = [pool[i] for i in clique if i < len(self.candidates)]
-        # loops of one new keyframe to neighbouring old ones are one piece of evidence, not many
-        if len({pool[i].i for i in clique}) < cfg.pcm_min_clique or not new:
-            return False
-        for cand in new:
-            self.backend.add(Factor(kind="loop", keys=(cand.j, cand.i),
-                                    measurement=_pose(cand.z), covariance=_cov9(cand.covariance),
-                                    robust=cfg.robust_kernel))
-            self.accepted.append(cand)
-        self.candidates = [c for c in self.candidates if c not in new]
-        return True
 
     # -- outputs
 
@@ -396,7 +258,7 @@ class Slam:
             keys=keys, stamps_ns=tuple(k.stamp_ns for k in self.keyframes),
             poses=tuple(poses[k] for k in keys),
             covariances=tuple(_cov9(self.marginals[k]) for k in keys),
-            factors=tuple(self.backend.factors), loops_rejected=self.rejected)
+            factors=tuple(self.backend.factors), loops_rejected=self.loops.rejected)
         stamp = kf.stamp_ns
         out.append(Envelope.wrap(topics.SLAM_GRAPH, stamp, graph))
         out.append(Envelope.wrap(topics.SLAM_SCAN, stamp, KeyframeScan(
@@ -435,7 +297,7 @@ class Slam:
                 self._on_sonar(env, out)
         if len(self.keyframes) == keyframes:
             wall0 = time.perf_counter()
-            if self._loop_slice():
+            if self.loops.step():
                 out.append(Envelope.wrap(topics.timing(self.name), t_ns,
                                          Timing(name="loop", wall_s=time.perf_counter() - wall0)))
         estimate = self._pose_estimate()

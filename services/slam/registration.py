@@ -5,7 +5,11 @@
   around the guess: the pose whose transformed source has the most points within `inlier_m` of
   the target wins (a distance transform of the rasterised target makes each count a lookup).
 * `rival_ratio`: how distinct a match is (the best shifted alternative's score over its own).
-* `restarts_agree`: the repeatability test of a match (ICP from several starts ends in one place).
+* `same_side_share`: whether both sensors see the matched surfaces from the same side.
+* `constrained_directions`: the translation directions a match fixes (a straight wall: only the
+  one across it).
+* `restarts_agree` / `restart_checks`: the repeatability test of a match (ICP from several
+  starts ends in one place, measured along the fixed directions).
 * `match_covariance`: the covariance of an aligned match from the point-to-line Hessian,
   Sigma = s^2 (sum J_i^T J_i)^-1 with J_i = n_i^T [I, R'(th) p_i] and s^2 the mean residual.
 
@@ -15,7 +19,7 @@ Poses are (x, y, theta) of the source frame in the target frame: p_t = R(theta) 
 from __future__ import annotations
 
 import math
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass
 
 import numpy as np
@@ -170,30 +174,88 @@ def sampled_search(source: np.ndarray, target: np.ndarray, guess: tuple[float, f
 
 def rival_ratio(source: np.ndarray, target: np.ndarray, pose: tuple[float, float, float],
                 half_m: float, step_m: float, inlier_m: float, exclude_m: float,
-                max_points: int = 300) -> float:
+                max_points: int = 300, directions: np.ndarray | None = None) -> float:
     """How well the best shift of at least `exclude_m` (within `half_m`) scores against the
     match itself: source points within `inlier_m` of the target there over here. Near 1 where
     the structure repeats (a trestle's piles every 10 m, a row of slip piles): the match is one
-    of several equally good ones, and only the prior picks between them."""
+    of several equally good ones, and only the prior picks between them.
+
+    `directions` (unit rows, from `constrained_directions`): a shift counts as a rival only by
+    its part along them. Along a straight wall every slide fits as well, but the match does not
+    claim to measure that slide, so it is no rival."""
     source = thin(source, max_points)
     near, lo, cell = _near_target(target, half_m, inlier_m)
     offsets = np.arange(-half_m, half_m + 1e-9, step_m)
     offsets = offsets - offsets[np.argmin(np.abs(offsets))]  # the grid passes through pose
     counts = _counts(source, near, lo, cell, pose, offsets)
     here = counts[np.argmin(np.abs(offsets)), np.argmin(np.abs(offsets))]
-    far = np.hypot(offsets[:, None], offsets[None, :]) >= exclude_m
+    shift = np.stack(np.broadcast_arrays(offsets[:, None], offsets[None, :]), axis=-1)
+    if directions is not None:
+        shift = shift @ np.asarray(directions).T
+    far = np.linalg.norm(shift, axis=-1) >= exclude_m
     return float(counts[far].max()) / max(int(here), 1) if far.any() else 0.0
+
+
+def same_side_share(source: np.ndarray, target: np.ndarray, pose: tuple[float, float, float],
+                    max_distance_m: float, normals: np.ndarray, tree: cKDTree,
+                    target_origin: tuple[float, float] = (0.0, 0.0)) -> float:
+    """The share of matched points whose surface both sensors see from the same side: the
+    target's sensor at `target_origin`, the source's at the origin of its frame (`pose` in the
+    target frame). A sonar sees a face only from the water in front of it, so a match that lays
+    one face of a pier on the other (sensors on either side of it) is wrong however well it
+    fits: the points agree, their viewpoints cannot."""
+    moved = transform(source, pose)
+    d, j = tree.query(moved, distance_upper_bound=max_distance_m)
+    ok = np.isfinite(d)
+    if not ok.any():
+        return 0.0
+    q, n = target[j[ok]], normals[j[ok]]
+    side_t = np.einsum("ni,ni->n", n, q - np.asarray(target_origin))
+    side_s = np.einsum("ni,ni->n", n, q - np.asarray(pose[:2]))
+    return float(np.mean(side_t * side_s > 0))
+
+
+def constrained_directions(source: np.ndarray, target: np.ndarray,
+                           pose: tuple[float, float, float], max_distance_m: float,
+                           normals: np.ndarray, tree: cKDTree, degenerate_ratio: float,
+                           heading_weight: float = 0.0) -> np.ndarray:
+    """The translation directions (unit rows, target frame) that an aligned match fixes.
+
+    From the point-to-line information H = J^T J at the match, with the heading prior's weight
+    on the heading and the heading marginalised out (Schur complement): when the weaker
+    direction carries less than `degenerate_ratio` of the stronger one's information (a
+    straight wall: the slide along it costs nothing), only the stronger direction is fixed;
+    else both are (the identity)."""
+    r, J = _point_to_line(source, target, normals, tree, pose, max_distance_m)
+    if len(r) < 3:
+        return np.eye(2)
+    H = J.T @ J
+    H[2, 2] += heading_weight
+    Htt = H[:2, :2] - np.outer(H[:2, 2], H[2, :2]) / max(H[2, 2], 1e-12)
+    vals, vecs = np.linalg.eigh(Htt)
+    if vals[0] >= degenerate_ratio * max(vals[1], 1e-12):
+        return np.eye(2)
+    return vecs[:, 1][None, :]
 
 
 def restarts_agree(align: Callable[[tuple[float, float, float]], Match],
                    pose: tuple[float, float, float], distance_m: float,
-                   max_spread_m: float) -> bool:
+                   max_spread_m: float, directions: np.ndarray | None = None) -> bool:
     """Whether `align` (a registration from a start pose) comes back to `pose` from starts
-    `distance_m` away along +-x and +-y. A match of a lone wall or of one arc of a round pen
-    has a family of equally good answers, and where ICP ends in it depends on where it started:
-    such a match measures nothing along that family, however well it fits."""
-    return all(returns_to(align(start).pose, pose, max_spread_m)
-               for start in restart_poses(pose, distance_m))
+    `distance_m` away along +-x and +-y. A match of one arc of a round pen has a family of
+    equally good answers, and where ICP ends in it depends on where it started: such a match
+    measures nothing along that family, however well it fits. With `directions`, only the end
+    poses' offsets along them count (a wall: where ICP ends along it is no test)."""
+    return all(restart_checks(align, pose, distance_m, max_spread_m, directions))
+
+
+def restart_checks(align: Callable[[tuple[float, float, float]], Match],
+                   pose: tuple[float, float, float], distance_m: float,
+                   max_spread_m: float, directions: np.ndarray | None = None
+                   ) -> Iterator[bool]:
+    """The repeatability test one restart at a time (a caller may pause between them)."""
+    for start in restart_poses(pose, distance_m):
+        yield returns_to(align(start).pose, pose, max_spread_m, directions)
 
 
 def restart_poses(pose: tuple[float, float, float], distance_m: float
@@ -205,8 +267,12 @@ def restart_poses(pose: tuple[float, float, float], distance_m: float
 
 
 def returns_to(other: tuple[float, float, float], pose: tuple[float, float, float],
-               max_spread_m: float) -> bool:
-    return math.hypot(other[0] - pose[0], other[1] - pose[1]) <= max_spread_m
+               max_spread_m: float, directions: np.ndarray | None = None) -> bool:
+    """Whether `other` lies within `max_spread_m` of `pose` (along `directions` only)."""
+    d = np.array([other[0] - pose[0], other[1] - pose[1]])
+    if directions is not None:
+        d = np.asarray(directions) @ d
+    return float(np.linalg.norm(d)) <= max_spread_m
 
 
 def match_covariance(source: np.ndarray, target: np.ndarray, match: Match,

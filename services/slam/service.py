@@ -5,6 +5,7 @@ from __future__ import annotations
 
 from vmnav.services.slam.core import Slam
 from vmnav.services.slam.ekf import DeadReckoning
+from vmnav.services.slam.loops import LoopCloser, LoopParams
 from vmnav.services.slam.occupancy import DeformableOccupancy
 from vmnav.shared.prior import load_prior
 from vmnav.shared.wiring import RunContext
@@ -21,7 +22,7 @@ def make(name: str, ctx: RunContext) -> Slam:
     x0, y0, x1, y1 = world.bounds_m
     occupancy = DeformableOccupancy((x0 - m, y0 - m, x1 + m, y1 + m), cfg.occupancy_resolution_m,
                                     cfg.occupancy_hit, cfg.occupancy_miss, cfg.occupancy_clamp)
-    slam = Slam(name, cfg, dr, occupancy)
+    slam = Slam(name, cfg, dr, occupancy, LoopCloser(LoopParams.from_config(cfg)))
     if ctx.config.mission.prior is not None:
         prior = load_prior(ctx.config.mission.prior)
         slam.load_prior(prior.graph, prior.scans)
