@@ -18,7 +18,7 @@ from vmnav.shared.wiring import RunContext
 
 RUNNERS = ("zenoh", "inproc")
 _PACKAGES = ("eclipse-zenoh", "mcap", "protobuf", "numpy", "scipy", "pydantic", "gtsam",
-             "open3d-cpu", "kiss-icp", "scikit-learn", "ompl", "filterpy")
+             "open3d-cpu", "scikit-learn", "ompl", "filterpy")
 
 
 def new_run_id(prefix: str) -> str:
