@@ -13,6 +13,7 @@ from pathlib import Path
 from typing import Annotated
 
 import typer
+from rich import box
 from rich.console import Console
 from rich.table import Table
 
@@ -34,6 +35,35 @@ console = Console(stderr=True)
 out = Console()
 
 RUNNER_HELP = "zenoh: one process per service over Zenoh; inproc: all in this process"
+
+
+def _dflt(text: str) -> str:
+    """A default the help cannot show by itself (None standing for a derived path, say), written
+    so that the rich help renderer prints it instead of eating the brackets as markup."""
+    return f" \\[default: {text}]"
+
+
+def _print_json(data: object) -> None:
+    """Strict JSON on stdout: a figure a short run could not measure (NaN) is null."""
+    import math
+
+    def clean(v: object) -> object:
+        if isinstance(v, float) and not math.isfinite(v):
+            return None
+        if isinstance(v, dict):
+            return {k: clean(x) for k, x in v.items()}
+        if isinstance(v, (list, tuple)):
+            return [clean(x) for x in v]
+        return v
+
+    print(json.dumps(clean(data), allow_nan=False))
+
+
+def _claim(outputs: list, force: bool) -> None:  # type: ignore[type-arg]
+    """Check the files a command will write before its work starts, and say where they go."""
+    from vmnav.cli.paths import claim
+
+    claim(outputs, force, lambda text: console.print(text, highlight=False, soft_wrap=True))
 
 
 def _version(value: bool) -> None:
@@ -82,30 +112,45 @@ EnvArg = Annotated[str, typer.Argument(callback=_check_world,
 SeedOpt = Annotated[int, typer.Option(min=0, help="master seed")]
 RunnerOpt = Annotated[str, typer.Option(callback=_check_runner, help=RUNNER_HELP)]
 MaxSimOpt = Annotated[float, typer.Option(min=0.1, help="simulated seconds at most")]
-ConfigOpt = Annotated[Path | None, typer.Option(help="TOML or JSON config file")]
+ConfigOpt = Annotated[Path | None, typer.Option(help="TOML or JSON config file (vmnav config "
+                                               "shows what it resolves to)"
+                                               + _dflt("none: the built-in defaults and "
+                                                       "VMNAV_* environment variables"))]
 JsonSummaryOpt = Annotated[bool, typer.Option("--json", help="print a JSON summary last")]
-RunIdOpt = Annotated[str | None, typer.Option(help="namespace of the run [default: new]")]
+RunIdOpt = Annotated[str | None, typer.Option(help="namespace of the run"
+                                              + _dflt("a new one, <graph>-<8 hex digits>"))]
 ZenohConfigOpt = Annotated[Path | None, typer.Option(help="Zenoh JSON5 config: join a router "
-                                                     "instead of hosting one")]
+                                                     "instead of hosting one"
+                                                     + _dflt("none: host a router on "
+                                                             "127.0.0.1"))]
 SpawnOpt = Annotated[bool, typer.Option("--spawn/--attach", help="start the service processes; "
                                         "--attach: they are started elsewhere (compose.yaml)")]
+ForceOpt = Annotated[bool, typer.Option("--force", help="replace output files that exist; without "
+                                        "it only files named on the command line are replaced")]
+
+
+def _record_opt(default: str) -> object:
+    """--record, the one name of the recording a run command writes (--out: its alias)."""
+    return typer.Option("--record", "--out", help="MCAP file to write" + _dflt(default))
 
 
 @app.command(rich_help_panel="Run")
 def demo(
     runner: RunnerOpt = "zenoh",
     seed: SeedOpt = 0,
-    record: Annotated[Path | None, typer.Option(help="MCAP file to write "
-                                                "[default: recordings/demo-<seed>.mcap]")] = None,
+    record: Annotated[Path | None, _record_opt("recordings/demo-<seed>.mcap")] = None,
     max_sim_time: MaxSimOpt = 60.0,
     config: ConfigOpt = None,
     json_out: JsonSummaryOpt = False,
     run_id: RunIdOpt = None,
     zenoh_config: ZenohConfigOpt = None,
     spawn: SpawnOpt = True,
+    force: ForceOpt = False,
 ) -> None:
-    """Drive the toy plant to its target with the toy controller, recorded: the foundation's demo
-    of the bus, the runners and the recorder (the real mission arrives with the planner)."""
+    """Drive a toy plant to its target with a toy controller, recorded: a check in seconds that
+    the bus, the runners and the recorder work here (the vehicle pipeline: vmnav drive, explore,
+    mission)."""
+    from vmnav.cli.paths import Output
     from vmnav.shared.config import load_config
     from vmnav.shared.recording import inspect as inspect_recording
     from vmnav.shared.recording import payload_digest
@@ -113,7 +158,10 @@ def demo(
 
     cfg = load_config(config, run={"seed": seed, "max_sim_time_s": max_sim_time},
                       zenoh={"config_file": zenoh_config} if zenoh_config else {})
+    named = record is not None
     record = record or Path("recordings") / f"demo-{seed}.mcap"
+    if spawn:  # attached: the recorder runs elsewhere and writes there
+        _claim([Output(record, named, "--record")], force)
     result = _run_with_progress("toy", graph("toy"), cfg, runner, record, run_id, spawn)
     if not spawn:
         console.print(f"run {run_id or 'toy'} finished; the recorder wrote {record}")
@@ -135,11 +183,11 @@ def demo(
     console.print(f"[bold]{state}[/] after {summary['sim_time_s']:.1f} s simulated, "
                   f"{summary['distance_m']:.1f} m travelled; {info.messages} messages in {record}")
     if json_out:
-        print(json.dumps(summary))
+        _print_json(summary)
 
 
 def _run_with_progress(graph_name, services, cfg, runner, record,  # type: ignore[no-untyped-def]
-                       run_id=None, spawn=True):
+                       run_id=None, spawn=True, command=None):
     from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn
 
     from vmnav.shared.runs import launch
@@ -159,14 +207,15 @@ def _run_with_progress(graph_name, services, cfg, runner, record,  # type: ignor
                     text += f", det(Sigma)^(1/3) {status.uncertainty:.3f}"
                 bar.update(task, completed=min(t_ns / 1e9, total), status=text)
 
-        return launch(graph_name, services, cfg, runner, record, on_tick, run_id, spawn)
+        return launch(graph_name, services, cfg, runner, record, on_tick, run_id, spawn, command)
 
 
 @app.command(rich_help_panel="Worlds")
 def worlds(
     json_out: Annotated[bool, typer.Option("--json", help="print JSON")] = False,
 ) -> None:
-    """The built-in environments: size, start and goals."""
+    """The built-in environments: size, start and goals, in the map frame (ENU: x east, y north;
+    yaw counter-clockwise from +x, so 0 deg faces east and 90 deg north)."""
     from vmnav.shared.world import builtin_worlds, load_world
 
     rows = []
@@ -177,39 +226,77 @@ def worlds(
                      "goals": [list(g) for g in w.goals], "structures": len(w.structures),
                      "description": w.description})
     if json_out:
-        print(json.dumps(rows))
+        _print_json(rows)
         return
-    table = Table("world", "size (m)", "start (x, y, yaw deg)", "goals 1, 2, 3", "structures")
+    table = Table(box=box.SIMPLE_HEAD, caption="map frame ENU: x east, y north; yaw "
+                  "counter-clockwise from +x (east); compass heading = (90 - yaw) mod 360",
+                  caption_justify="left")
+    for head in ("world", "size (m)", "start (m)", "yaw", "goals (m)", "structures"):
+        table.add_column(head, no_wrap=True)
     for r in rows:
         table.add_row(r["name"], "{:g} x {:g}".format(*r["size_m"]),
-                      "({:g}, {:g}, {:g})".format(*r["start"]),
-                      "  ".join("({:g}, {:g})".format(*g) for g in r["goals"]),
+                      "({:g}, {:g})".format(*r["start"][:2]), f"{r['start'][2]:g} deg",
+                      "\n".join(f"{i}: ({g[0]:g}, {g[1]:g})"
+                                for i, g in enumerate(r["goals"], start=1)),
                       str(r["structures"]))
+    out.print(table)
+
+
+@app.command("config", rich_help_panel="Worlds")
+def config_command(
+    key: Annotated[str | None, typer.Argument(help="a section (planner) or one key "
+                                              "(planner.alpha_per_m)" + _dflt("everything"))]
+    = None,
+    config: ConfigOpt = None,
+    json_out: Annotated[bool, typer.Option("--json", help="print JSON (with each value's "
+                                           "description)")] = False,
+) -> None:
+    """The resolved configuration a run starts from: every value with its unit and where it
+    came from (default, the --config file, or a VMNAV_* environment variable); a run command's
+    own flags (--seed, --max-sim-time, ...) override these."""
+    from vmnav.cli.config_cmd import config_rows, show
+    from vmnav.shared.errors import ConfigError
+
+    rows = config_rows(config, key)
+    if not rows:
+        raise ConfigError(f"no config section or key {key!r}; see vmnav config")
+    if json_out:
+        _print_json(rows)
+        return
+    heads = ("key", "value", "unit", "source") + (("description",) if out.width >= 140 else ())
+    table = Table(box=box.SIMPLE_HEAD)
+    for head in heads:
+        table.add_column(head, overflow="fold")
+    for r in rows:
+        table.add_row(*(show(r["value"]) if h == "value" else r[h] for h in heads))
     out.print(table)
 
 
 @app.command(rich_help_panel="Run")
 def drive(
     env: EnvArg,
-    route: Annotated[str, typer.Option(help="explore, goal1, goal2 or goal3 (a straight line)")]
+    route: Annotated[str, typer.Option(help="explore: the world's exploration route; goal1, "
+                                       "goal2, goal3: a straight line from the start")]
     = "explore",
-    pose_source: Annotated[str, typer.Option(help="truth: guidance on sim/truth (no SLAM)")]
+    pose_source: Annotated[str, typer.Option(help="truth: guidance on sim/truth, no SLAM; slam: "
+                                             "guidance on slam/pose with SLAM in the loop")]
     = "truth",
     runner: RunnerOpt = "zenoh",
     seed: SeedOpt = 0,
-    record: Annotated[Path | None, typer.Option(help="MCAP file to write "
-                                                "[default: recordings/drive-<env>-<seed>.mcap]")]
-    = None,
+    record: Annotated[Path | None, _record_opt("recordings/drive-<env>-<seed>.mcap")] = None,
     max_sim_time: MaxSimOpt = 3600.0,
     config: ConfigOpt = None,
     json_out: JsonSummaryOpt = False,
     run_id: RunIdOpt = None,
     zenoh_config: ZenohConfigOpt = None,
     spawn: SpawnOpt = True,
+    force: ForceOpt = False,
 ) -> None:
-    """Drive a route of ENV in closed loop (sim + guidance/control) and record it."""
+    """Drive a route of ENV in closed loop (sim + guidance/control) and record it; report the
+    cross-track error and how far plain dead reckoning (DVL + IMU) drifts from the truth."""
     import numpy as np
 
+    from vmnav.cli.paths import Output
     from vmnav.services.control.service import route_of
     from vmnav.shared.analysis import (
         cross_track_errors,
@@ -231,7 +318,10 @@ def drive(
                       control={"pose_source": source},
                       zenoh={"config_file": zenoh_config} if zenoh_config else {})
     name = Path(env).stem
+    named = record is not None
     record = record or Path("recordings") / f"drive-{name}-{seed}.mcap"
+    if spawn:
+        _claim([Output(record, named, "--record")], force)
     services = graph("explore" if pose_source == "slam" else "drive")
     result = _run_with_progress("drive", services, cfg, runner, record, run_id, spawn)
     if not spawn:
@@ -242,24 +332,30 @@ def drive(
     xte = cross_track_errors(run.truth.xy[::10], route_of(world, cfg.mission))
     dr_distance, dr_error = dead_reckoning_error(run)
     status = result.status
+    dr_100 = error_at_distance(dr_distance, dr_error, 100.0)
     summary = {
         "env": name, "route": route, "runner": runner, "seed": seed,
         "state": status.state if status else "none", "reason": status.reason if status else "",
         "sim_time_s": result.end_ns / 1e9, "distance_m": run.truth.length_m,
         "cross_track_mean_m": float(np.mean(xte)), "cross_track_max_m": float(np.max(xte)),
-        "dead_reckoning_error_at_100m_m": error_at_distance(dr_distance, dr_error, 100.0),
+        "dead_reckoning_error_at_100m_m": None if np.isnan(dr_100) else dr_100,
         "dead_reckoning_error_max_m": float(max(dr_error, default=0.0)),
         "recording": str(record),
     }
+    worst = summary["dead_reckoning_error_max_m"]
+    drift = (f"{dr_100:.1f} m off after 100 m, {worst:.1f} m at worst"
+             if summary["dead_reckoning_error_at_100m_m"] is not None
+             else f"{worst:.1f} m off at worst (the run did not reach 100 m)")
+    state = summary["state"]
+    if state not in ("reached", "failed"):
+        state = {"time-limit": "stopped at the time limit"}.get(result.stop_reason, state)
     console.print(
-        f"[bold]{summary['state']}[/] {summary['reason']} after {summary['sim_time_s']:.0f} s "
-        f"simulated, {summary['distance_m']:.0f} m; cross-track mean "
+        f"[bold]{state}[/]{' ' + summary['reason'] if summary['reason'] else ''} after "
+        f"{summary['sim_time_s']:.0f} s simulated, {summary['distance_m']:.0f} m; cross-track mean "
         f"{summary['cross_track_mean_m']:.2f} m, max {summary['cross_track_max_m']:.2f} m; "
-        f"dead reckoning is {summary['dead_reckoning_error_at_100m_m']:.1f} m off after 100 m, "
-        f"{summary['dead_reckoning_error_max_m']:.1f} m at worst; "
-        f"recorded to {record}")
+        f"dead reckoning {drift}; recorded to {record}")
     if json_out:
-        print(json.dumps(summary))
+        _print_json(summary)
 
 
 def _explore(env: str, seed: int, out_file: Path, runner: str, max_sim_time: float,
@@ -272,7 +368,11 @@ def _explore(env: str, seed: int, out_file: Path, runner: str, max_sim_time: flo
     cfg = load_config(config, run={"seed": seed, "max_sim_time_s": max_sim_time},
                       mission={"world": env, "route": "explore"},
                       control={"pose_source": "slam/pose"})
-    result = _run_with_progress("explore", graph("explore"), cfg, runner, out_file)
+    # the command that makes this exploration by itself (a mission may be running it first)
+    command = (f"vmnav explore {env} --seed {seed} --record {out_file} --runner {runner} "
+               f"--max-sim-time {max_sim_time:g}" + (f" --config {config}" if config else ""))
+    result = _run_with_progress("explore", graph("explore"), cfg, runner, out_file,
+                                command=command)
     report = slam_report(out_file)
     summary = {"env": Path(env).stem, "seed": seed, "runner": runner,
                "state": result.status.state if result.status else "none",
@@ -297,20 +397,25 @@ def _exploration_path(env: str, seed: int) -> Path:
 def explore(
     env: EnvArg,
     seed: SeedOpt = 0,
-    out_file: Annotated[Path | None, typer.Option("--out", help="MCAP file to write "
-                                                  "[default: recordings/explore-<env>-<seed>"
-                                                  ".mcap]")] = None,
+    out_file: Annotated[Path | None,
+                        _record_opt("recordings/explore-<env>-<seed>.mcap, the prior a mission "
+                                    "looks for")] = None,
     runner: RunnerOpt = "zenoh",
     max_sim_time: MaxSimOpt = 3600.0,
     config: ConfigOpt = None,
     json_out: JsonSummaryOpt = False,
+    force: ForceOpt = False,
 ) -> None:
     """The prior exploration: drive ENV's exploration route with sonar SLAM in the loop
-    (guidance on slam/pose), record it, and report SLAM against the recorded truth."""
-    summary = _explore(env, seed, out_file or _exploration_path(env, seed), runner,
-                       max_sim_time, config)
+    (guidance on slam/pose), record it, and report SLAM against the recorded truth. The marina's
+    route takes about 24 minutes simulated (2-3 minutes of wall time)."""
+    from vmnav.cli.paths import Output
+
+    path = out_file or _exploration_path(env, seed)
+    _claim([Output(path, out_file is not None, "--record")], force)
+    summary = _explore(env, seed, path, runner, max_sim_time, config)
     if json_out:
-        print(json.dumps(summary))
+        _print_json(summary)
 
 
 def _check_planner(value: str) -> str:
@@ -354,24 +459,28 @@ def mission(
     goal: Annotated[int, typer.Option(min=1, max=3, help="the world's goal 1, 2 or 3")] = 1,
     planner: PlannerOpt = "vm",
     seed: SeedOpt = 0,
-    prior: Annotated[Path | None, typer.Option(help="the prior exploration recording "
-                                               "[default: recordings/explore-<env>-<seed>.mcap, "
-                                               "explored first when missing]")] = None,
-    runner: RunnerOpt = "zenoh",
-    record: Annotated[Path | None, typer.Option(help="MCAP file to write [default: recordings/"
-                                                "mission-<env>-<goal>-<planner>-<seed>.mcap]")]
+    prior: Annotated[Path | None, typer.Option(
+        help="the prior exploration recording"
+        + _dflt("recordings/explore-<env>-<seed>.mcap; when it is missing, a full exploration "
+                "(vmnav explore) runs first: about 24 min simulated, minutes of wall time"))]
     = None,
+    runner: RunnerOpt = "zenoh",
+    record: Annotated[Path | None,
+                      _record_opt("recordings/mission-<env>-<goal>-<planner>-<seed>.mcap, and "
+                                  "its PNG beside it")] = None,
     max_sim_time: MaxSimOpt = 1800.0,
     config: ConfigOpt = None,
     json_out: JsonSummaryOpt = False,
     run_id: RunIdOpt = None,
     zenoh_config: ZenohConfigOpt = None,
     spawn: SpawnOpt = True,
+    force: ForceOpt = False,
 ) -> None:
     """Plan and drive to a goal of ENV under uncertainty, starting SLAM and the virtual map from
     a prior exploration; record it, draw it (PNG beside the recording) and report it.
 
     Exits 0 when the goal is reached, 1 when the mission failed or ran out of time."""
+    from vmnav.cli.paths import Output
     from vmnav.shared.analysis import load_run, mission_report, mission_trace
     from vmnav.shared.config import load_config
     from vmnav.shared.prior import load_prior
@@ -379,6 +488,13 @@ def mission(
 
     _check_goal_in_world(env, goal)
     name = Path(env).stem
+    named = record is not None
+    record = record or Path("recordings") / f"mission-{name}-{goal}-{planner}-{seed}.mcap"
+    outputs = [Output(record, named, "--record"), Output(record.with_suffix(".png"), named,
+                                                         "--record")] if spawn else []
+    if prior is None and not _exploration_path(env, seed).exists():
+        outputs.insert(0, Output(_exploration_path(env, seed), False, "--prior"))
+    _claim(outputs, force)
     if prior is None:
         prior = _exploration_path(env, seed)
         if not prior.exists():
@@ -395,7 +511,6 @@ def mission(
                                "prior": str(prior)},
                       planner={"strategy": planner}, control={"pose_source": "slam/pose"},
                       zenoh={"config_file": zenoh_config} if zenoh_config else {})
-    record = record or Path("recordings") / f"mission-{name}-{goal}-{planner}-{seed}.mcap"
     wall0 = time.perf_counter()
     result = _run_with_progress("mission", graph("mission"), cfg, runner, record, run_id, spawn)
     wall = time.perf_counter() - wall0
@@ -427,7 +542,7 @@ def mission(
         f"{report.rmse_m:.2f} m, final error {report.final_error_m:.2f} m; utility evaluation "
         f"{report.utility_ms_mean:.2f} ms per replan; recorded to {record}, drawn in {png}")
     if json_out:
-        print(json.dumps(summary))
+        _print_json(summary)
     if state != "reached":
         raise typer.Exit(1)
 
@@ -435,8 +550,11 @@ def mission(
 def _draw_mission(record: Path, env: str, trace, title: str) -> Path:  # type: ignore[no-untyped-def]
     """The mission's PNG beside its recording, with the candidates of its first replan that
     chose a place-revisiting action (else of its first replan)."""
+    import numpy as np
+
     from vmnav.cli.plots import plot_mission
     from vmnav.shared import topics
+    from vmnav.shared.analysis import recorded_config
     from vmnav.shared.recording import iter_envelopes
     from vmnav.shared.world import load_world
 
@@ -446,22 +564,28 @@ def _draw_mission(record: Path, env: str, trace, title: str) -> Path:  # type: i
             vmap = env_.decode()
         elif env_.topic == topics.CANDIDATES:
             c = env_.decode()
-            first = first or c
+            first = first or (c, env_.stamp_ns)
             if shown is None and c.candidates and c.candidates[c.chosen].kind == "pr":
-                shown = c
+                shown = (c, env_.stamp_ns)
     png = record.with_suffix(".png")
-    return plot_mission(vmap, load_world(env), trace, shown or first, title, png)
+    cands, stamp = shown or first or (None, None)
+    cfg = recorded_config(record)
+    prior = 4 * float(np.log(cfg.mapper.prior_sigma_m)) if cfg else None  # log det(s0^2 I)
+    return plot_mission(vmap, load_world(env), trace, cands, title, png,
+                        replan_stamp_ns=stamp, prior_logdet=prior)
 
 
 @app.command(rich_help_panel="Recordings")
 def replan(
     file: Annotated[Path, typer.Argument(help="a mission recording (vmnav mission)")],
-    planner: Annotated[str | None, typer.Option("--planner", help="vm or sd "
-                                                "[default: the recorded one]")] = None,
+    planner: Annotated[str | None, typer.Option("--planner", help="vm or sd"
+                                                + _dflt("the recorded one"))] = None,
     out_file: Annotated[Path | None, typer.Option("--out", help="recording of the new planner "
-                                                  "outputs [default: FILE.replan-<planner>"
-                                                  ".mcap]")] = None,
+                                                  "outputs"
+                                                  + _dflt("FILE.replan-<planner>.mcap, beside "
+                                                          "FILE"))] = None,
     json_out: JsonSummaryOpt = False,
+    force: ForceOpt = False,
 ) -> None:
     """Re-plan a mission offline: feed its recorded planner inputs, tick by tick, to a fresh
     planner, write the new planner outputs to a recording, and compare every replan's decision
@@ -469,11 +593,12 @@ def replan(
     if not); with another planner the table shows where it would have chosen differently."""
     from rich.progress import Progress
 
+    from vmnav.cli.paths import Output, derived_metadata, guard_input
     from vmnav.shared import topics
     from vmnav.shared.analysis import recorded_config
     from vmnav.shared.errors import RecordingError
     from vmnav.shared.offline import rerun
-    from vmnav.shared.recording import RecordingWriter, iter_envelopes, read_metadata
+    from vmnav.shared.recording import RecordingWriter, iter_envelopes
     from vmnav.shared.wiring import RunContext
 
     cfg = recorded_config(file)
@@ -485,14 +610,16 @@ def replan(
     recorded_planner = cfg.planner.strategy
     planner = _check_planner(planner) if planner else recorded_planner
     new_cfg = cfg.with_overrides(planner={"strategy": planner})
-    out_file = out_file or file.with_suffix(f".replan-{planner}.mcap")
+    outputs = [Output(out_file or file.with_suffix(f".replan-{planner}.mcap"),
+                      out_file is not None)]
+    guard_input(file, outputs)
+    _claim(outputs, force)
+    out_file = outputs[0].path
     watched = (topics.PATH, topics.CANDIDATES)
     recorded = [e for e in iter_envelopes(file) if e.topic in watched and e.publisher == "planner"]
     ctx = RunContext("replan", new_cfg, ("planner",))
-    meta = read_metadata(file)
-    meta["vmnav.config"] = {"json": new_cfg.to_json()}
-    meta["vmnav.replan"] = {"source": str(file), "planner": planner,
-                            "recorded_planner": recorded_planner}
+    meta = derived_metadata(file, "replan", new_cfg.to_json(), planner=planner,
+                            recorded_planner=recorded_planner)
     writer = RecordingWriter(out_file, meta)
     new: list = []  # type: ignore[type-arg]
     try:
@@ -541,10 +668,10 @@ def replan(
                   f"{'identical to' if identical else 'differ from'} the recording's; "
                   f"written to {out_file}")
     if json_out:
-        print(json.dumps({"recording": str(file), "planner": planner,
-                          "recorded_planner": recorded_planner, "replans": len(rows),
-                          "same": len(rows) - differ, "identical": identical,
-                          "out": str(out_file), "decisions": rows}))
+        _print_json({"recording": str(file), "planner": planner,
+                     "recorded_planner": recorded_planner, "replans": len(rows),
+                     "same": len(rows) - differ, "identical": identical,
+                     "out": str(out_file), "decisions": rows})
     if planner == recorded_planner and not identical:
         console.print("[bold red]error:[/] the same planner and config decided differently: "
                       "the planner is not deterministic")
@@ -556,13 +683,17 @@ def vmap(
     file: Annotated[Path, typer.Argument(help="a recording with slam/graph and slam/occupancy "
                                          "(an exploration, say)")],
     out_file: Annotated[Path | None, typer.Option("--out", help="recording to write with "
-                                                  "map/virtual [default: FILE.vmap.mcap]")] = None,
-    png: Annotated[Path | None, typer.Option(help="PNG to draw [default: beside --out]")] = None,
+                                                  "map/virtual"
+                                                  + _dflt("FILE.vmap.mcap, beside FILE"))] = None,
+    png: Annotated[Path | None, typer.Option(help="PNG to draw"
+                                             + _dflt("the --out file with .png"))] = None,
+    force: ForceOpt = False,
 ) -> None:
     """Build the virtual map from the last slam/graph and slam/occupancy of a recording, write
     it as a recording with map/virtual, and draw it."""
     import numpy as np
 
+    from vmnav.cli.paths import Output, derived_metadata, guard_input
     from vmnav.cli.plots import plot_virtual_map
     from vmnav.services.mapper.builder import build
     from vmnav.services.mapper.service import params_of
@@ -574,6 +705,13 @@ def vmap(
     from vmnav.shared.recording import RecordingWriter, iter_envelopes, read_metadata
     from vmnav.shared.world import WorldError, load_world
 
+    read_metadata(file)  # a missing or bad file fails here, before anything is written
+    record_out = Output(out_file or file.with_suffix(".vmap.mcap"), out_file is not None)
+    png_out = Output(png or record_out.path.with_suffix(".png"),
+                     png is not None or out_file is not None, "--png")
+    guard_input(file, [record_out, png_out])
+    _claim([record_out, png_out], force)
+    out_file, png = record_out.path, png_out.path
     last: dict[str, Envelope] = {}
     for env in iter_envelopes(file):
         if env.topic in (topics.SLAM_GRAPH, topics.SLAM_OCCUPANCY):
@@ -589,9 +727,7 @@ def vmap(
         t0 = time.perf_counter()
         vm = build(graph, occupancy, params_of(cfg), stamp)
         wall = time.perf_counter() - t0
-    out_file = out_file or file.with_suffix(".vmap.mcap")
-    meta = read_metadata(file)
-    meta["vmnav.vmap"] = {"source": str(file), "keyframes": str(len(graph.keys))}
+    meta = derived_metadata(file, "vmap", cfg.to_json(), keyframes=str(len(graph.keys)))
     writer = RecordingWriter(out_file, meta)
     writer.write(Envelope(topics.VIRTUAL_MAP, stamp, vm.encode(), "mapper", 0))
     writer.close()
@@ -599,8 +735,8 @@ def vmap(
         world = load_world(cfg.mission.world)
     except WorldError:
         world = None
-    png = png or out_file.with_suffix(".png")
-    plot_virtual_map(vm, world, np.array(graph.poses)[:, :2], png)
+    plot_virtual_map(vm, world, np.array(graph.poses)[:, :2], png,
+                     prior_logdet=4 * float(np.log(cfg.mapper.prior_sigma_m)))
     observed = int((vm.logdet < np.log(cfg.mapper.prior_sigma_m**4) - 1e-9).sum())
     console.print(f"virtual map {vm.cov_xx.shape[1]} x {vm.cov_xx.shape[0]} cells of "
                   f"{vm.resolution_m:g} m from {len(graph.keys)} keyframes in {wall:.2f} s; "
@@ -609,13 +745,18 @@ def vmap(
 
 @app.command(rich_help_panel="Recordings")
 def plot(
-    file: Annotated[Path, typer.Argument(help="an MCAP recording of a drive or a mission")],
-    out_png: Annotated[Path | None, typer.Option("--out", help="PNG to write "
-                                                 "[default: beside FILE]")] = None,
+    file: Annotated[Path, typer.Argument(help="an MCAP recording of a drive, an exploration or "
+                                         "a mission")],
+    out_png: Annotated[Path | None, typer.Option("--out", help="PNG to write"
+                                                 + _dflt("FILE.plot.png, beside FILE (never "
+                                                         "the mission's own FILE.png)"))] = None,
     allow_truncated: Annotated[bool, typer.Option(help="draw the readable part of a file "
                                                   "cut short")] = False,
+    force: ForceOpt = False,
 ) -> None:
-    """Draw a recording: structures, true path, estimated path when present, sonar coverage."""
+    """Draw a recording: structures, sonar coverage, the true path, the dead-reckoning path
+    (DVL + IMU), and the SLAM estimate with its loop closures when present."""
+    from vmnav.cli.paths import Output, guard_input
     from vmnav.cli.plots import plot_run
     from vmnav.shared.analysis import load_run
     from vmnav.shared.errors import RecordingError
@@ -623,19 +764,39 @@ def plot(
     from vmnav.shared.world import load_world
 
     inspect_recording(file, allow_truncated)  # a bad file fails here with its one-line error
+    outputs = [Output(out_png or file.with_suffix(".plot.png"), out_png is not None)]
+    guard_input(file, outputs)
+    _claim(outputs, force)
     run = load_run(file, allow_truncated)
     if run.config is None or len(run.truth.xy) == 0:
         raise RecordingError(f"{file}: no vmnav config or no sim/truth in it: nothing to draw")
-    png = plot_run(run, load_world(run.config.mission.world), out_png or file.with_suffix(".png"))
+    png = plot_run(run, load_world(run.config.mission.world), outputs[0].path,
+                   _loop_closures(file, allow_truncated))
     console.print(f"wrote {png}")
+
+
+def _loop_closures(file: Path, allow_truncated: bool):  # type: ignore[no-untyped-def]
+    """The last slam/graph's keyframe positions and its loop factors' key pairs, if any."""
+    from vmnav.shared import topics
+    from vmnav.shared.recording import iter_envelopes
+
+    last = None
+    for env in iter_envelopes(file, allow_truncated):
+        if env.topic == topics.SLAM_GRAPH:
+            last = env
+    return last.decode() if last is not None else None
 
 
 @app.command(rich_help_panel="Run")
 def service(
     name: Annotated[str, typer.Argument(help="the service to run, e.g. recorder")],
     namespace: Annotated[str, typer.Option(help="the run id to join")] = "default",
-    zenoh_config: Annotated[Path | None, typer.Option(help="Zenoh JSON5 config file")] = None,
-    connect: Annotated[list[str] | None, typer.Option(help="Zenoh endpoint to connect to")] = None,
+    zenoh_config: Annotated[Path | None, typer.Option(help="Zenoh JSON5 config file"
+                                                      + _dflt("none"))] = None,
+    connect: Annotated[list[str] | None, typer.Option(help="Zenoh endpoint to connect to "
+                                                      "(repeatable)" + _dflt("none: the "
+                                                      "--zenoh-config file's endpoints"))]
+    = None,
     manifest_timeout: Annotated[float, typer.Option(help="seconds to wait for the run")] = 60.0,
 ) -> None:
     """Run one service as its own process, joining run NAMESPACE over Zenoh (the launcher of a
@@ -666,18 +827,28 @@ def inspect(
 
     info = inspect_recording(file, allow_truncated)
     if json_out:
-        print(json.dumps(info.to_json()))
+        _print_json(info.to_json())
         return
     head = f"{file}: {info.messages} messages over {info.duration_s:.2f} s simulated"
     out.print(head + (" [red](truncated)[/]" if info.truncated else ""))
-    table = Table("topic", "publisher", "schema", "encoding", "count", "rate Hz")
+    table = Table(box=box.SIMPLE_HEAD, pad_edge=False)
+    for head, justify in (("topic", "left"), ("from", "left"), ("schema", "left"),
+                          ("encoding", "left"), ("count", "right"), ("Hz", "right")):
+        table.add_column(head, justify=justify, overflow="fold")  # wrap a long name, never cut it
     for c in info.channels:
         table.add_row(c.topic, c.publisher, c.schema_name, c.message_encoding, str(c.count),
                       f"{c.rate_hz:.2f}")
     out.print(table)
     for name, data in info.metadata.items():
-        shown = {k: (v if len(v) < 80 else v[:77] + "...") for k, v in data.items()}
-        out.print(f"[bold]{name}[/] {shown}")
+        out.print(f"[bold]{name}[/]", highlight=False)
+        if len(data) > 6 and all(len(v) < 40 for v in data.values()):  # versions: one paragraph
+            out.print("  " + ", ".join(f"{k} {v}" for k, v in data.items()), highlight=False,
+                      markup=False)
+            continue
+        for k, v in data.items():
+            if len(v) > 300:
+                v = f"{v[:60]}... ({len(v)} characters; vmnav inspect --json shows it all)"
+            out.print(f"  {k}: {v}", highlight=False, markup=False)
 
 
 @app.command(rich_help_panel="Recordings")
@@ -707,11 +878,13 @@ def replay(
     speed: Annotated[float, typer.Option(callback=_check_speed,
                                          help="simulated seconds per wall second")] = 1.0,
     fast: Annotated[bool, typer.Option(help="publish as fast as the bus takes it")] = False,
-    namespace: Annotated[str | None, typer.Option(help="run id to publish under "
-                                                  "[default: the recording's]")] = None,
-    connect: Annotated[list[str] | None, typer.Option(help="Zenoh endpoint to connect to "
-                                                      f"[default: {DEFAULT_ENDPOINT}]")] = None,
-    zenoh_config: Annotated[Path | None, typer.Option(help="Zenoh JSON5 config file")] = None,
+    namespace: Annotated[str | None, typer.Option(help="run id to publish under"
+                                                  + _dflt("the recording's run id"))] = None,
+    connect: Annotated[list[str] | None, typer.Option(help="Zenoh endpoint to connect to"
+                                                      + _dflt(f"{DEFAULT_ENDPOINT}, unless "
+                                                              "--zenoh-config"))] = None,
+    zenoh_config: Annotated[Path | None, typer.Option(help="Zenoh JSON5 config file"
+                                                      + _dflt("none"))] = None,
     wait: Annotated[float, typer.Option(help="seconds to wait for a subscriber")] = 10.0,
 ) -> None:
     """Republish a recording on Zenoh in stamp order."""
@@ -738,22 +911,29 @@ def replay(
 @app.command(rich_help_panel="Recordings")
 def record(
     namespace: Annotated[str, typer.Option(help="run id to record")],
-    out_file: Annotated[Path, typer.Option("--out", help="MCAP file to write")],
-    listen: Annotated[list[str] | None, typer.Option(help="endpoint to listen on as a router "
-                                                     f"[default: {DEFAULT_ENDPOINT}]")] = None,
-    connect: Annotated[list[str] | None, typer.Option(help="endpoint to connect to instead")]
+    out_file: Annotated[Path, typer.Option("--out", "--record", help="MCAP file to write "
+                                           "(replaced if it exists)")],
+    listen: Annotated[list[str] | None, typer.Option(help="endpoint to listen on as a router"
+                                                     + _dflt(DEFAULT_ENDPOINT))] = None,
+    connect: Annotated[list[str] | None, typer.Option(help="endpoint to connect to instead, as "
+                                                      "a peer" + _dflt("none: listen"))]
     = None,
-    zenoh_config: Annotated[Path | None, typer.Option(help="Zenoh JSON5 config file")] = None,
+    zenoh_config: Annotated[Path | None, typer.Option(help="Zenoh JSON5 config file"
+                                                      + _dflt("none"))] = None,
     idle_timeout: Annotated[float | None, typer.Option(help="stop after this many seconds "
-                                                       "without a message")] = None,
+                                                       "without a message"
+                                                       + _dflt("none: wait for the end of "
+                                                               "the stream or Ctrl-C"))] = None,
 ) -> None:
     """Record everything published under a namespace (a replay, a run you did not launch) until
     the stream ends or Ctrl-C."""
     import signal
     import threading
 
+    from vmnav.cli.paths import Output
     from vmnav.shared.replay import record_namespace
 
+    _claim([Output(out_file, True)], False)
     stop = threading.Event()
     signal.signal(signal.SIGINT, lambda *_: stop.set())
     signal.signal(signal.SIGTERM, lambda *_: stop.set())
@@ -781,7 +961,7 @@ def bench_bus(
 
     results = run_bench(ticks, repeats, messages, console)
     if json_out:
-        print(json.dumps(results))
+        _print_json(results)
 
 
 @bench_app.command("sim")
@@ -797,13 +977,15 @@ def bench_sim(
 
     results = run_bench(world, sim_seconds, repeats, console)
     if json_out:
-        print(json.dumps(results))
+        _print_json(results)
 
 
 @bench_app.command("mapper")
 def bench_mapper(
     worlds: Annotated[list[str] | None, typer.Option("--world", help="worlds whose "
-                                                     "exploration priors to build from")] = None,
+                                                     "exploration priors to build from"
+                                                     + _dflt("marina, fish-farm, "
+                                                             "bridge-tunnel"))] = None,
     repeats: Annotated[int, typer.Option(min=1, help="repeated builds")] = 5,
     json_out: Annotated[bool, typer.Option("--json", help="print JSON")] = False,
 ) -> None:
@@ -816,13 +998,14 @@ def bench_mapper(
     results = run_bench(worlds if worlds is not None else ["marina", "fish-farm",
                                                            "bridge-tunnel"], repeats, console)
     if json_out:
-        print(json.dumps(results))
+        _print_json(results)
 
 
 @bench_app.command("planner")
 def bench_planner(
-    worlds: Annotated[list[str] | None, typer.Option("--world", help="worlds to plan in "
-                                                     "[default: all three]")] = None,
+    worlds: Annotated[list[str] | None, typer.Option("--world", help="worlds to plan in"
+                                                     + _dflt("marina, fish-farm, "
+                                                             "bridge-tunnel"))] = None,
     positions: Annotated[int, typer.Option(min=1, help="replan positions along each "
                                            "exploration route (each to all three goals)")] = 20,
     json_out: Annotated[bool, typer.Option("--json", help="print JSON")] = False,
@@ -835,7 +1018,7 @@ def bench_planner(
         _check_world(w)
     results = run_bench(worlds or ["marina", "fish-farm", "bridge-tunnel"], positions, console)
     if json_out:
-        print(json.dumps(results))
+        _print_json(results)
 
 
 @bench_app.command("slam")
@@ -852,7 +1035,7 @@ def bench_slam(
 
     results = run_bench(world, laps, console)
     if json_out:
-        print(json.dumps(results))
+        _print_json(results)
 
 
 def main() -> None:

@@ -124,8 +124,15 @@ class SlamReport:
     worst_loop_error_m: float  # accepted loop measurement against the truth
     mean_nees: float  # keyframe positions, 2-DOF (expected value 2)
 
-    def to_json(self) -> dict[str, float]:
-        return {k: (round(v, 4) if isinstance(v, float) else v) for k, v in self.__dict__.items()}
+    def to_json(self) -> dict[str, float | None]:
+        return _json_figures(self.__dict__)
+
+
+def _json_figures(figures: dict[str, float]) -> dict[str, float | None]:
+    """Figures for JSON: rounded, and null for one a short run could not measure (NaN is not
+    JSON)."""
+    return {k: (None if isinstance(v, float) and not np.isfinite(v) else
+                round(v, 4) if isinstance(v, float) else v) for k, v in figures.items()}
 
 
 def _truth_pose_at(run: RunData, stamps: np.ndarray) -> np.ndarray:
@@ -239,8 +246,8 @@ class MissionReport:
     astar_ms_mean: float
     loops_accepted: int
 
-    def to_json(self) -> dict[str, float]:
-        return {k: (round(v, 4) if isinstance(v, float) else v) for k, v in self.__dict__.items()}
+    def to_json(self) -> dict[str, float | None]:
+        return _json_figures(self.__dict__)
 
 
 def mission_report(path: Path, allow_truncated: bool = False, run: RunData | None = None,

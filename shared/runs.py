@@ -51,16 +51,17 @@ def git_revision() -> str:
 
 
 def run_metadata(
-    config: VmnavConfig, runner: str, graph: str, run_id: str
+    config: VmnavConfig, runner: str, graph: str, run_id: str, command: str | None = None
 ) -> dict[str, dict[str, str]]:
-    """MCAP metadata records: how to reproduce the run."""
+    """MCAP metadata records: how to reproduce the run. `command`: the command line that makes
+    this run by itself, when it is not this process's (a mission's prior exploration)."""
     return {
         "vmnav.run": {
             "run_id": run_id,
             "graph": graph,
             "runner": runner,
             "seed": str(config.run.seed),
-            "command": " ".join(["vmnav", *sys.argv[1:]]),
+            "command": command or " ".join(["vmnav", *sys.argv[1:]]),
         },
         "vmnav.config": {"json": config.to_json()},
         "vmnav.versions": package_versions(),
@@ -77,13 +78,14 @@ def launch(
     on_tick: TickCallback | None = None,
     run_id: str | None = None,
     spawn: bool = True,
+    command: str | None = None,
 ) -> RunResult:
     """Run `services` under `runner` ("zenoh" or "inproc"), recording to `recording`."""
     if runner not in RUNNERS:
         raise ConfigError(f"unknown runner {runner!r}; choose one of {', '.join(RUNNERS)}")
     run_id = run_id or new_run_id(graph)
     ctx = RunContext(run_id, config, services, recording,
-                     run_metadata(config, runner, graph, run_id))
+                     run_metadata(config, runner, graph, run_id, command))
     if runner == "inproc":
         return run_inproc(ctx, on_tick)
     from vmnav.shared.zenoh_runner import run_zenoh
