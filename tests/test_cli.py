@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import os
 import shutil
 import subprocess
 import sys
@@ -169,3 +170,54 @@ def test_ctrl_c_on_the_launcher_stops_the_run_and_finishes_the_recording(tmp_pat
     assert "Traceback" not in err
     info = json.loads(run_cli("inspect", str(record), "--json", check=True).stdout)
     assert not info["truncated"] and info["messages"] > 100
+
+
+def test_config_command_shows_values_units_and_sources(tmp_path):
+    cfg = tmp_path / "c.toml"
+    cfg.write_text("[planner]\nalpha_per_m = 2.5\n")
+    env = {"VMNAV_RUN__SEED": "7"}
+    proc = subprocess.run([*VMNAV, "config", "--config", str(cfg), "--json"], capture_output=True,
+                          text=True, timeout=60, env={**os.environ, **env})
+    assert proc.returncode == 0, proc.stderr
+    rows = {r["key"]: r for r in json.loads(proc.stdout)}
+    assert rows["planner.alpha_per_m"] == {**rows["planner.alpha_per_m"], "value": 2.5,
+                                           "unit": "1/m", "source": f"file {cfg}"}
+    assert rows["run.seed"]["value"] == 7 and rows["run.seed"]["source"] == "env VMNAV_RUN__SEED"
+    assert rows["planner.d_sd_m"]["source"] == "default" and rows["planner.d_sd_m"]["unit"] == "m"
+    assert rows["sim.sonar.rate_hz"]["unit"] == "Hz"
+    table = run_cli("config", "planner", check=True).stdout
+    assert "planner.alpha_per_m" in table and "run.seed" not in table
+    _one_line_error(run_cli("config", "nonsense"), "no config section or key")
+
+
+def test_worlds_table_fits_80_columns_and_states_the_yaw_convention():
+    env = dict(os.environ, COLUMNS="80")
+    proc = subprocess.run([*VMNAV, "worlds"], capture_output=True, text=True, timeout=60,
+                          env=env, check=True)
+    assert "…" not in proc.stdout and max(len(ln) for ln in proc.stdout.splitlines()) <= 80
+    assert "counter-clockwise from +x (east)" in proc.stdout
+    assert "3: (200, 188)" in proc.stdout  # a goal's coordinates stay on one line
+
+
+def test_inspect_table_does_not_cut_names_at_80_columns(tmp_path):
+    path = tmp_path / "run.mcap"
+    toy_run("inproc", path, toy_config(sim_s=2.0))
+    env = dict(os.environ, COLUMNS="80")
+    proc = subprocess.run([*VMNAV, "inspect", str(path)], capture_output=True, text=True,
+                          timeout=60, env=env, check=True)
+    assert "…" not in proc.stdout and "vmnav.versions" in proc.stdout
+
+
+def test_license_and_citation_are_there_for_a_user_to_find():
+    import tomllib
+
+    project = tomllib.loads((REPO / "pyproject.toml").read_text())["project"]
+    assert project["license"] == "BSD-3-Clause"
+    assert (REPO / "LICENSE").read_text().startswith("BSD 3-Clause License")
+    yaml = pytest.importorskip("yaml")
+    cff = yaml.safe_load((REPO / "CITATION.cff").read_text())
+    paper = cff["preferred-citation"]
+    assert paper["title"] == "Real-Time Planning Under Uncertainty for AUVs Using Virtual Maps"
+    assert [a["family-names"] for a in paper["authors"]][0] == "Collado-Gonzalez"
+    assert cff["license"] == project["license"] and cff["version"] == project["version"]
+    assert paper["title"] in (REPO / "README.md").read_text().replace("\n> ", " ")
