@@ -378,14 +378,18 @@ def _explore(env: str, seed: int, out_file: Path, runner: str, max_sim_time: flo
                "state": result.status.state if result.status else "none",
                "sim_time_s": result.end_ns / 1e9, **report.to_json(),
                "recording": str(out_file)}
+    state = summary["state"] if summary["state"] in ("reached", "failed") else \
+        {"time-limit": "stopped at the time limit"}.get(result.stop_reason, summary["state"])
+    worst = (f"worst accepted loop {report.worst_loop_error_m:.2f} m off the truth"
+             if report.loops_accepted else "no loop accepted")
     console.print(
-        f"[bold]{summary['state']}[/] after {summary['sim_time_s']:.0f} s simulated, "
+        f"[bold]{state}[/] after {summary['sim_time_s']:.0f} s simulated, "
         f"{report.distance_m:.0f} m; {report.keyframes} keyframes, {report.icp_factors} ICP "
         f"factors, loop closures {report.loops_accepted} accepted / {report.loops_rejected} "
         f"rejected; position RMSE: SLAM {report.slam_rmse_m:.2f} m online, "
         f"{report.graph_rmse_m:.2f} m in the final graph, dead reckoning "
-        f"{report.dead_reckoning_rmse_m:.2f} m; worst accepted loop {report.worst_loop_error_m:.2f}"
-        f" m off the truth; mean NEES {report.mean_nees:.2f} (2-DOF); recorded to {out_file}")
+        f"{report.dead_reckoning_rmse_m:.2f} m; {worst}; mean NEES {report.mean_nees:.2f} "
+        f"(2-DOF); recorded to {out_file}")
     return summary
 
 
@@ -534,7 +538,8 @@ def mission(
                "sim_time_s": result.end_ns / 1e9, "wall_s": round(wall, 2), **report.to_json(),
                "prior": str(prior), "recording": str(record), "png": str(png)}
     console.print(
-        f"[bold]{state}[/] {summary['reason']} after {summary['sim_time_s']:.0f} s simulated "
+        f"[bold]{state if state in ('reached', 'failed') else 'stopped:'}[/] "
+        f"{summary['reason']} after {summary['sim_time_s']:.0f} s simulated "
         f"({wall:.0f} s wall), {report.distance_m:.0f} m, {report.replans} replans "
         f"({report.revisits} place-revisiting), {report.loops_accepted} loop closures; pose "
         f"uncertainty det(Sigma)^(1/3) mean {report.uncertainty_mean:.3f}, max "

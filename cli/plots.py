@@ -27,7 +27,7 @@ ESTIMATE = "tab:orange"
 DEAD_RECKONING = "tab:purple"
 LOOP = "tab:red"
 ELLIPSE = "tab:pink"
-CHOSEN = "tab:green"
+CHOSEN = "white"  # a broad band: it stands out on every virtual-map colour
 OTHER = "0.55"
 REVISIT = "magenta"
 STRUCTURE = "0.3"
@@ -229,13 +229,16 @@ def plot_mission(vmap, world: World, trace, candidates, title: str, out: Path,  
 
 
 def _draw_candidates(ax: plt.Axes, trace, candidates, stamp_ns: int | None) -> None:  # type: ignore[no-untyped-def]
-    """One replan's candidates: the chosen one as a broad green band over the paths (the true
-    path stays visible through it), the others thin grey; their targets; the vehicle there."""
+    """One replan's candidates: the chosen one as a broad, black-edged white band along the
+    paths (drawn under them, it is wider than they are), the others thin grey; their targets;
+    the vehicle there, as a ring (it may stand on the start)."""
     n = candidates.replan
     for i, c in enumerate(candidates.candidates):
         path = np.asarray(c.path)
         if i == candidates.chosen:
-            ax.plot(path[:, 0], path[:, 1], lw=6, color=CHOSEN, alpha=0.45, zorder=7,
+            ax.plot(path[:, 0], path[:, 1], lw=6, color=CHOSEN, alpha=0.75, zorder=4.5,
+                    path_effects=[pe.Stroke(linewidth=8, foreground="black", alpha=0.5),
+                                  pe.Normal()],
                     solid_capstyle="round", label=f"chosen candidate of replan {n} ({c.kind})")
         else:
             ax.plot(path[:, 0], path[:, 1], lw=0.9, color=OTHER, zorder=4)
@@ -258,5 +261,5 @@ def _draw_candidates(ax: plt.Axes, trace, candidates, stamp_ns: int | None) -> N
     if stamp_ns is not None and len(trace.stamps_ns):
         k = min(int(np.searchsorted(trace.stamps_ns, stamp_ns)), len(trace.stamps_ns) - 1)
         x, y = trace.estimate[k, :2]
-        ax.plot(x, y, "o", color=CHOSEN, mec="black", ms=10, zorder=9,
+        ax.plot(x, y, "o", mfc="none", mec="black", mew=2.2, ms=16, zorder=9,
                 label=f"vehicle (estimate) at replan {n}, t = {stamp_ns / 1e9:.0f} s")
