@@ -138,7 +138,7 @@ def _record_opt(default: str) -> object:
 def demo(
     runner: RunnerOpt = "zenoh",
     seed: SeedOpt = 0,
-    record: Annotated[Path | None, _record_opt("recordings/demo-<seed>.mcap")] = None,
+    record: Annotated[Path | None, _record_opt("demo-SEED.mcap in recordings/")] = None,
     max_sim_time: MaxSimOpt = 60.0,
     config: ConfigOpt = None,
     json_out: JsonSummaryOpt = False,
@@ -283,7 +283,7 @@ def drive(
     = "truth",
     runner: RunnerOpt = "zenoh",
     seed: SeedOpt = 0,
-    record: Annotated[Path | None, _record_opt("recordings/drive-<env>-<seed>.mcap")] = None,
+    record: Annotated[Path | None, _record_opt("drive-ENV-SEED.mcap in recordings/")] = None,
     max_sim_time: MaxSimOpt = 3600.0,
     config: ConfigOpt = None,
     json_out: JsonSummaryOpt = False,
@@ -402,8 +402,8 @@ def explore(
     env: EnvArg,
     seed: SeedOpt = 0,
     out_file: Annotated[Path | None,
-                        _record_opt("recordings/explore-<env>-<seed>.mcap, the prior a mission "
-                                    "looks for")] = None,
+                        _record_opt("explore-ENV-SEED.mcap in recordings/, the prior a "
+                                    "mission looks for")] = None,
     runner: RunnerOpt = "zenoh",
     max_sim_time: MaxSimOpt = 3600.0,
     config: ConfigOpt = None,
@@ -465,12 +465,13 @@ def mission(
     seed: SeedOpt = 0,
     prior: Annotated[Path | None, typer.Option(
         help="the prior exploration recording"
-        + _dflt("recordings/explore-<env>-<seed>.mcap; when it is missing, a full exploration "
-                "(vmnav explore) runs first: about 24 min simulated, minutes of wall time"))]
+        + _dflt("explore-ENV-SEED.mcap in recordings/; when it is missing, a full "
+                "exploration (vmnav explore) runs first: about 24 min simulated, minutes of "
+                "wall time"))]
     = None,
     runner: RunnerOpt = "zenoh",
     record: Annotated[Path | None,
-                      _record_opt("recordings/mission-<env>-<goal>-<planner>-<seed>.mcap, and "
+                      _record_opt("mission-ENV-GOAL-PLANNER-SEED.mcap in recordings/, and "
                                   "its PNG beside it")] = None,
     max_sim_time: MaxSimOpt = 1800.0,
     config: ConfigOpt = None,
@@ -496,9 +497,9 @@ def mission(
     record = record or Path("recordings") / f"mission-{name}-{goal}-{planner}-{seed}.mcap"
     outputs = [Output(record, named, "--record"), Output(record.with_suffix(".png"), named,
                                                          "--record")] if spawn else []
-    if prior is None and not _exploration_path(env, seed).exists():
-        outputs.insert(0, Output(_exploration_path(env, seed), False, "--prior"))
-    _claim(outputs, force)
+    explore_first = prior is None and not _exploration_path(env, seed).exists()
+    if explore_first:  # checked before the exploration; else once the prior is known good
+        _claim([Output(_exploration_path(env, seed), False, "--prior"), *outputs], force)
     if prior is None:
         prior = _exploration_path(env, seed)
         if not prior.exists():
@@ -510,6 +511,8 @@ def mission(
     if loaded.world is not None and Path(loaded.world).stem != name:
         raise typer.BadParameter(f"{prior} explored {Path(loaded.world).stem}, not {name}",
                                  param_hint="--prior")
+    if not explore_first:
+        _claim(outputs, force)
     cfg = load_config(config, run={"seed": seed, "max_sim_time_s": max_sim_time},
                       mission={"world": env, "route": "planner", "goal": goal,
                                "prior": str(prior)},
@@ -587,7 +590,7 @@ def replan(
                                                 + _dflt("the recorded one"))] = None,
     out_file: Annotated[Path | None, typer.Option("--out", help="recording of the new planner "
                                                   "outputs"
-                                                  + _dflt("FILE.replan-<planner>.mcap, beside "
+                                                  + _dflt("FILE.replan-PLANNER.mcap, beside "
                                                           "FILE"))] = None,
     json_out: JsonSummaryOpt = False,
     force: ForceOpt = False,
@@ -1043,7 +1046,23 @@ def bench_slam(
         _print_json(results)
 
 
+def _short_helps(typer_app: typer.Typer) -> None:
+    """The command lists of `vmnav --help` show each command's first docstring paragraph as one
+    flowing line (the rich help keeps a docstring's hard line breaks there, and breaks them
+    mid-sentence)."""
+    import inspect as pyinspect
+
+    for info in typer_app.registered_commands:
+        doc = pyinspect.getdoc(info.callback) if info.callback else None
+        if info.short_help is None and info.help is None and doc:
+            info.short_help = " ".join(doc.split("\n\n")[0].split())
+    for group in typer_app.registered_groups:
+        if group.typer_instance is not None:
+            _short_helps(group.typer_instance)
+
+
 def main() -> None:
+    _short_helps(app)
     try:
         app()
     except VmnavError as exc:

@@ -21,10 +21,10 @@ def _commands(group: TyperGroup, path: tuple[str, ...] = ()):
 COMMANDS = sorted(_commands(typer.main.get_command(app)), key=lambda c: c[0])
 
 
-def _help(path: tuple[str, ...]) -> str:
-    # wide enough that no help line wraps: each option's row is one line
-    result = CliRunner().invoke(app, [*path, "--help"], env={"TERMINAL_WIDTH": "1000",
-                                                            "COLUMNS": "1000"})
+def _help(path: tuple[str, ...], width: int = 1000) -> str:
+    # by default wide enough that no help line wraps: each option's row is one line
+    result = CliRunner().invoke(app, [*path, "--help"], env={"TERMINAL_WIDTH": str(width),
+                                                            "COLUMNS": str(width)})
     assert result.exit_code == 0, result.output
     return result.output
 
@@ -56,8 +56,8 @@ def test_every_option_with_a_default_shows_it(path, command):
 
 def test_derived_defaults_survive_the_markup():
     text = _help(("mission",))
-    assert "[default: recordings/mission-<env>-<goal>-<planner>-<seed>.mcap" in text
-    assert "explore-<env>-<seed>.mcap; when it is missing, a full exploration" in text
+    assert "[default: mission-ENV-GOAL-PLANNER-SEED.mcap in recordings/" in text
+    assert "explore-ENV-SEED.mcap in recordings/; when it is missing, a full exploration" in text
     assert "[default: FILE.plot.png" in _help(("plot",))
 
 
@@ -66,3 +66,8 @@ def test_every_command_that_records_takes_record_and_out():
         command = dict(COMMANDS)[(name,)]
         record = next(p for p in command.params if p.name in ("record", "out_file"))
         assert {"--record", "--out"} <= set(record.opts), name
+
+
+@pytest.mark.parametrize("path", [c[0] for c in COMMANDS], ids=[" ".join(c[0]) for c in COMMANDS])
+def test_help_on_100_columns_cuts_nothing(path):
+    assert "…" not in _help(path, 100)
