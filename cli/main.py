@@ -397,6 +397,14 @@ def _exploration_path(env: str, seed: int) -> Path:
     return Path("recordings") / f"explore-{Path(env).stem}-{seed}.mcap"
 
 
+def _claim_priors(worlds: list[str]) -> None:
+    """A benchmark explores the worlds whose seed-0 prior is missing: check where it writes."""
+    from vmnav.cli.paths import Output
+
+    _claim([Output(_exploration_path(w, 0), False, "--world") for w in worlds
+            if not _exploration_path(w, 0).exists()], False)
+
+
 @app.command(rich_help_panel="Run")
 def explore(
     env: EnvArg,
@@ -504,7 +512,7 @@ def mission(
         prior = _exploration_path(env, seed)
         if not prior.exists():
             console.print(f"no exploration of {name} with seed {seed} yet: exploring first "
-                          f"({prior})")
+                          f"({prior}; --prior F starts from another one)")
             _explore(env, seed, prior, runner, 3600.0, config)
     with console.status(f"reading the prior {prior}"):
         loaded = load_prior(prior)
@@ -1003,8 +1011,9 @@ def bench_mapper(
 
     for w in worlds or []:
         _check_world(w)
-    results = run_bench(worlds if worlds is not None else ["marina", "fish-farm",
-                                                           "bridge-tunnel"], repeats, console)
+    worlds = worlds if worlds is not None else ["marina", "fish-farm", "bridge-tunnel"]
+    _claim_priors(worlds)
+    results = run_bench(worlds, repeats, console)
     if json_out:
         _print_json(results)
 
@@ -1024,7 +1033,9 @@ def bench_planner(
 
     for w in worlds or []:
         _check_world(w)
-    results = run_bench(worlds or ["marina", "fish-farm", "bridge-tunnel"], positions, console)
+    worlds = worlds or ["marina", "fish-farm", "bridge-tunnel"]
+    _claim_priors(worlds)
+    results = run_bench(worlds, positions, console)
     if json_out:
         _print_json(results)
 
@@ -1041,6 +1052,7 @@ def bench_slam(
     (one per tick between keyframes), their sum per keyframe, and the map update."""
     from vmnav.cli.bench import bench_slam as run_bench
 
+    _claim_priors([world])
     results = run_bench(world, laps, console)
     if json_out:
         _print_json(results)

@@ -130,6 +130,10 @@ def plot_run(run: RunData, world: World, out: Path, graph=None) -> Path:  # type
         _path(ax, run.estimate.xy, "estimate", "SLAM estimate (slam/pose)")
     if graph is not None:
         where = {k: p for k, p in zip(graph.keys, graph.poses, strict=True)}
+        kf = np.asarray(graph.poses, dtype=float).reshape(-1, 3)
+        ax.plot(kf[:, 0], kf[:, 1], "o", color=ESTIMATE, mec="black", mew=0.4, ms=3.5,
+                ls="none", zorder=6.6, label=f"SLAM keyframes ({len(kf)}"
+                + (", with the prior's)" if run.config and run.config.mission.prior else ")"))
         loops = [f for f in graph.factors if f.kind == "loop"]
         for n, f in enumerate(loops):
             a, b = where[f.keys[0]], where[f.keys[1]]

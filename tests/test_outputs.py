@@ -125,7 +125,9 @@ def test_every_command_that_writes_fails_on_an_unwritable_path_before_it_starts(
     (tmp_path / "recordings").write_text("not a directory")
     for args in (("demo", "--runner", "inproc"), ("drive", POOL, "--runner", "inproc"),
                  ("explore", POOL, "--runner", "inproc"), ("mission", POOL, "--runner",
-                                                          "inproc")):
+                                                          "inproc"),
+                 ("bench", "mapper", "--world", POOL), ("bench", "planner", "--world", POOL),
+                 ("bench", "slam", "--world", POOL)):
         _one_line_error(run_cli(*args, timeout=60, cwd=tmp_path), "cannot write recordings/")
     # a directory where a file should go
     _one_line_error(run_cli("plot", mission, "--out", str(tmp_path)), "is a directory")
