@@ -42,7 +42,7 @@ def _figure(world_size: tuple[float, float]) -> tuple[plt.Figure, plt.Axes]:
     return fig, ax
 
 
-def _finish(fig: plt.Figure, ax: plt.Axes, title: str, out: Path, ncols: int = 4) -> Path:
+def _finish(fig: plt.Figure, ax: plt.Axes, title: str, ncols: int = 4) -> plt.Figure:
     ax.set_xlabel("x (m, east)")
     ax.set_ylabel("y (m, north)")
     ax.set_title(title)
@@ -50,6 +50,10 @@ def _finish(fig: plt.Figure, ax: plt.Axes, title: str, out: Path, ncols: int = 4
     if handles:
         fig.legend(handles, labels, loc="outside lower center", ncols=ncols, fontsize=8,
                    frameon=False)
+    return fig
+
+
+def _save(fig: plt.Figure, out: Path) -> Path:
     fig.savefig(out, dpi=110)
     plt.close(fig)
     return out
@@ -108,6 +112,11 @@ def coverage_grid(poses: np.ndarray, bounds: tuple[float, float, float, float],
 
 
 def plot_run(run: RunData, world: World, out: Path, graph=None) -> Path:  # type: ignore[no-untyped-def]
+    """`run_figure`, saved to `out`."""
+    return _save(run_figure(run, world, graph), out)
+
+
+def run_figure(run: RunData, world: World, graph=None) -> plt.Figure:  # type: ignore[no-untyped-def]
     """Sonar coverage on a scale, structures, the true path, the dead-reckoning path (what
     `vmnav drive` reports on), and, for a SLAM run, the estimate and the loop closures of its
     last graph (`graph`: a PoseGraph)."""
@@ -148,7 +157,7 @@ def plot_run(run: RunData, world: World, out: Path, graph=None) -> Path:  # type
     shown = ["true"] + (["dead-reckoned"] if len(run.dvl) > 1 else []) + (
         ["SLAM"] if run.estimate is not None else [])
     paths = " and ".join([", ".join(shown[:-1]), shown[-1]] if len(shown) > 1 else shown)
-    return _finish(fig, ax, f"{world.name}: sonar coverage; {paths} paths", out)
+    return _finish(fig, ax, f"{world.name}: sonar coverage; {paths} paths")
 
 
 def _vmap_image(fig: plt.Figure, ax: plt.Axes, vmap, prior_logdet: float | None) -> None:  # type: ignore[no-untyped-def]
@@ -181,6 +190,12 @@ def _vmap_image(fig: plt.Figure, ax: plt.Axes, vmap, prior_logdet: float | None)
 
 def plot_virtual_map(vmap, world: World | None, trajectory: np.ndarray, out: Path,  # type: ignore[no-untyped-def]
                      prior_logdet: float | None = None) -> Path:
+    """`vmap_figure`, saved to `out`."""
+    return _save(vmap_figure(vmap, world, trajectory, prior_logdet), out)
+
+
+def vmap_figure(vmap, world: World | None, trajectory: np.ndarray,  # type: ignore[no-untyped-def]
+                prior_logdet: float | None = None) -> plt.Figure:
     """The virtual map coloured by log det Sigma_v, its occupied and unobserved cells, the
     structures and the keyframe trajectory: the cost map a mission will plan on. The axes span
     the world when it is known (the map itself reaches past it by the occupancy margin)."""
@@ -197,7 +212,7 @@ def plot_virtual_map(vmap, world: World | None, trajectory: np.ndarray, out: Pat
         ax.plot(trajectory[:, 0], trajectory[:, 1], color=ESTIMATE, lw=1.2, marker=".", ms=3,
                 zorder=6, label="keyframes (SLAM estimate)")
     return _finish(fig, ax, "virtual map: how well a vehicle would be localised in each cell "
-                   "(dark: well)", out)
+                   "(dark: well)")
 
 
 def _ellipse_points(mean: np.ndarray, cov: np.ndarray, scale: float) -> np.ndarray:
@@ -210,6 +225,14 @@ def _ellipse_points(mean: np.ndarray, cov: np.ndarray, scale: float) -> np.ndarr
 def plot_mission(vmap, world: World, trace, candidates, title: str, out: Path,  # type: ignore[no-untyped-def]
                  ellipse_every_m: float = 15.0, replan_stamp_ns: int | None = None,
                  prior_logdet: float | None = None) -> Path:
+    """`mission_figure`, saved to `out`."""
+    return _save(mission_figure(vmap, world, trace, candidates, title, ellipse_every_m,
+                                replan_stamp_ns, prior_logdet), out)
+
+
+def mission_figure(vmap, world: World, trace, candidates, title: str,  # type: ignore[no-untyped-def]
+                   ellipse_every_m: float = 15.0, replan_stamp_ns: int | None = None,
+                   prior_logdet: float | None = None) -> plt.Figure:
     """The paper's Fig. 1 (bottom): the virtual map by log det, structures, start and goal, the
     true and estimated paths, 95 % confidence ellipses along the estimate, and the candidate
     actions of one replan (made at `replan_stamp_ns`, where the vehicle is marked)."""
@@ -229,7 +252,7 @@ def plot_mission(vmap, world: World, trace, candidates, title: str, out: Path,  
             next_at = d + ellipse_every_m
     if candidates is not None:
         _draw_candidates(ax, trace, candidates, replan_stamp_ns)
-    return _finish(fig, ax, title, out)
+    return _finish(fig, ax, title)
 
 
 def _draw_candidates(ax: plt.Axes, trace, candidates, stamp_ns: int | None) -> None:  # type: ignore[no-untyped-def]
