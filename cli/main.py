@@ -678,7 +678,7 @@ def replan(
     for r in rows:
         table.add_row(str(r["replan"]), f"{r['t_s']:.1f}", r["recorded"], r["new"],
                       "yes" if r["same"] else "[bold]no[/]")
-    out.print(table)
+    (console if json_out else out).print(table)  # with --json, stdout carries the JSON alone
     differ = sum(not r["same"] for r in rows)
     console.print(f"{len(rows) - differ} of {len(rows)} replans chose the same; outputs "
                   f"{'identical to' if identical else 'differ from'} the recording's; "

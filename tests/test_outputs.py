@@ -152,3 +152,16 @@ def test_json_of_short_runs_is_strict(tmp_path):
     for args in (("worlds", "--json"), ("config", "--json"),
                  ("inspect", str(tmp_path / "d.mcap"), "--json")):
         _strict(run_cli(*args, check=True).stdout)
+
+
+def test_with_json_stdout_is_one_strict_json_document(mission_dir, tmp_path):
+    mission = str(mission_dir / "recordings" / "mission-pool-2-vm-0.mcap")
+    prior = str(mission_dir / "recordings" / "explore-pool-0.mcap")
+    replan = run_cli("replan", mission, "--out", str(tmp_path / "r.mcap"), "--json", timeout=300,
+                     check=True)
+    assert _strict(replan.stdout)["identical"] is True
+    short = run_cli("mission", POOL, "--prior", prior, "--runner", "inproc", "--max-sim-time",
+                    "3", "--record", str(tmp_path / "m.mcap"), "--json", timeout=300)
+    assert short.returncode == 1  # out of time
+    summary = _strict(short.stdout)
+    assert summary["reached"] is False and "time limit" in summary["reason"]
