@@ -131,7 +131,17 @@ ForceOpt = Annotated[bool, typer.Option("--force", help="replace output files th
 
 def _record_opt(default: str) -> object:
     """--record, the one name of the recording a run command writes (--out: its alias)."""
-    return typer.Option("--record", "--out", help="MCAP file to write" + _dflt(default))
+    return typer.Option("--record", "--out", help="MCAP file to write (replaced if it exists)"
+                        + _dflt(default))
+
+
+def _ending(state: str, stop_reason: str) -> str:
+    """How a run ended, in words: reached or failed as the supervisor says, else why it stopped
+    (a run still 'running' at its time limit did not fail)."""
+    if state in ("reached", "failed"):
+        return state
+    return {"time-limit": "stopped at the time limit",
+            "interrupted": "interrupted"}.get(stop_reason, state)
 
 
 @app.command(rich_help_panel="Run")
@@ -346,9 +356,7 @@ def drive(
     drift = (f"{dr_100:.1f} m off after 100 m, {worst:.1f} m at worst"
              if summary["dead_reckoning_error_at_100m_m"] is not None
              else f"{worst:.1f} m off at worst (the run did not reach 100 m)")
-    state = summary["state"]
-    if state not in ("reached", "failed"):
-        state = {"time-limit": "stopped at the time limit"}.get(result.stop_reason, state)
+    state = _ending(summary["state"], result.stop_reason)
     console.print(
         f"[bold]{state}[/]{' ' + summary['reason'] if summary['reason'] else ''} after "
         f"{summary['sim_time_s']:.0f} s simulated, {summary['distance_m']:.0f} m; cross-track mean "
@@ -378,8 +386,7 @@ def _explore(env: str, seed: int, out_file: Path, runner: str, max_sim_time: flo
                "state": result.status.state if result.status else "none",
                "sim_time_s": result.end_ns / 1e9, **report.to_json(),
                "recording": str(out_file)}
-    state = summary["state"] if summary["state"] in ("reached", "failed") else \
-        {"time-limit": "stopped at the time limit"}.get(result.stop_reason, summary["state"])
+    state = _ending(summary["state"], result.stop_reason)
     worst = (f"worst accepted loop {report.worst_loop_error_m:.2f} m off the truth"
              if report.loops_accepted else "no loop accepted")
     console.print(
