@@ -18,6 +18,7 @@ from +x) and `base_link` (x forward, y left).
 from __future__ import annotations
 
 import base64
+import dataclasses
 import json
 from dataclasses import dataclass, field
 from functools import cache
@@ -27,10 +28,12 @@ import numpy as np
 from foxglove_schemas_protobuf.Grid_pb2 import Grid
 from foxglove_schemas_protobuf.PackedElementField_pb2 import PackedElementField
 from foxglove_schemas_protobuf.PointCloud_pb2 import PointCloud
+from foxglove_schemas_protobuf.RawImage_pb2 import RawImage
 from mcap_protobuf.schema import build_file_descriptor_set
 from pydantic import BaseModel, BeforeValidator, ConfigDict, PlainSerializer, WithJsonSchema
 
 from vmnav.shared.errors import VmnavError
+from vmnav.shared.protostruct import proto_struct
 
 JSON = "json"
 PROTOBUF = "protobuf"
@@ -63,7 +66,30 @@ B64Bytes = Annotated[
 """Raw bytes carried in JSON as base64, the way Foxglove's JSON decoder reads `bytes`."""
 
 
-class JsonMessage(BaseModel):
+class _Recorded:
+    """How a message is stored in a recording: by default exactly as it travels on the bus."""
+
+    @classmethod
+    def schema(cls) -> Schema:
+        raise NotImplementedError
+
+    @classmethod
+    def record_schema(cls) -> Schema:
+        """The schema a recording stores the message with."""
+        return cls.schema()
+
+    @classmethod
+    def to_record(cls, payload: bytes, stamp_ns: int) -> tuple[bytes, dict[str, str]]:
+        """(stored payload, the channel metadata it needs) of a bus payload."""
+        return payload, {}
+
+    @classmethod
+    def from_record(cls, data: bytes, metadata: dict[str, str]) -> bytes:
+        """The bus payload of a stored payload and its channel's metadata."""
+        return data
+
+
+class JsonMessage(_Recorded, BaseModel):
     """A message encoded as JSON and described by JSON Schema."""
 
     model_config = ConfigDict(frozen=True, extra="forbid", ser_json_inf_nan="strings")
@@ -92,8 +118,9 @@ def _json_schema(cls: type[JsonMessage]) -> Schema:
     return Schema(cls.SCHEMA_NAME, JSONSCHEMA, data, JSON)
 
 
-class ProtoMessage:
-    """A message carried as one of Foxglove's well-known protobuf schemas."""
+class ProtoMessage(_Recorded):
+    """A message carried as protobuf: one of Foxglove's well-known schemas, or vmnav's own
+    (`shared/protostruct.py`)."""
 
     PROTO: ClassVar[Any]
 
@@ -120,6 +147,19 @@ class ProtoMessage:
             raise MessageError(f"payload is not a valid {cls.PROTO.DESCRIPTOR.full_name}") from exc
         return cls.from_proto(proto)
 
+    @classmethod
+    def from_legacy_json(cls, data: bytes) -> bytes:
+        """The payload of a message that recordings of format 1 stored as JSON (the same field
+        names; bytes as base64)."""
+        try:
+            values = json.loads(data)
+            for f in dataclasses.fields(cls):  # type: ignore[arg-type]
+                if f.type in ("bytes", bytes) and isinstance(values.get(f.name), str):
+                    values[f.name] = base64.b64decode(values[f.name])
+            return cls(**values).encode()
+        except (ValueError, TypeError) as exc:
+            raise MessageError(f"old JSON payload is not a valid {cls.__name__}: {exc}") from exc
+
 
 @cache
 def _proto_schema(proto_cls: Any) -> Schema:
@@ -142,10 +182,10 @@ class Clock(JsonMessage):
     t_ns: int
 
 
-class Truth(JsonMessage):
+@proto_struct("vmnav.Truth")
+class Truth(ProtoMessage):
     """Ground-truth pose in `map` and body-frame velocity. Never an input to SLAM."""
 
-    SCHEMA_NAME: ClassVar[str] = "vmnav.Truth"
     x_m: float
     y_m: float
     yaw_rad: float
@@ -155,40 +195,80 @@ class Truth(JsonMessage):
     collided: bool = False  # the vehicle has hit a structure (it then stays where it hit)
 
 
-class DvlSample(JsonMessage):
+@proto_struct("vmnav.DvlSample")
+class DvlSample(ProtoMessage):
     """Doppler velocity log: body-frame velocity over ground."""
 
-    SCHEMA_NAME: ClassVar[str] = "vmnav.DvlSample"
     u_mps: float
     v_mps: float
 
 
-class ImuSample(JsonMessage):
+@proto_struct("vmnav.ImuSample")
+class ImuSample(ProtoMessage):
     """Heading (yaw in `map`) and yaw rate from the IMU / AHRS."""
 
-    SCHEMA_NAME: ClassVar[str] = "vmnav.ImuSample"
     yaw_rad: float
     yaw_rate_radps: float
 
 
-class SonarImage(JsonMessage):
+SONAR_FRAME = "sonar"  # the sonar's frame: base_link's, the sonar sits at the vehicle's origin
+
+
+@proto_struct("vmnav.SonarImage")
+class SonarImage(ProtoMessage):
     """Polar intensity image of a forward-looking imaging sonar.
 
     `image` holds `n_bins * n_beams` uint8 intensities, row-major: row i is range bin i
     (range_min_m + (i + 0.5) * bin size), column j is beam j with bearing `bearings_rad[j]`
     (counter-clockwise from the bow, so positive bearings look to port).
+
+    On the bus it is `vmnav.SonarImage` (protobuf, the image as raw bytes). A recording stores it
+    as a `foxglove.RawImage` (mono8, width n_beams, height n_bins), which Foxglove's image panel
+    shows, and keeps the geometry (ranges, bearings) in the channel's metadata: see
+    `to_record` / `from_record`.
     """
 
-    SCHEMA_NAME: ClassVar[str] = "vmnav.SonarImage"
     range_min_m: float
     range_max_m: float
     n_bins: int
     n_beams: int
     bearings_rad: tuple[float, ...]
-    image: B64Bytes
+    image: bytes
 
     def as_array(self) -> np.ndarray:
         return np.frombuffer(self.image, dtype=np.uint8).reshape(self.n_bins, self.n_beams)
+
+    @classmethod
+    def record_schema(cls) -> Schema:
+        return _proto_schema(RawImage)
+
+    @classmethod
+    def to_record(cls, payload: bytes, stamp_ns: int) -> tuple[bytes, dict[str, str]]:
+        """(RawImage payload, channel metadata with the geometry) of a bus payload."""
+        msg = cls.decode(payload)
+        raw = RawImage(frame_id=SONAR_FRAME, width=msg.n_beams, height=msg.n_bins,
+                       encoding="mono8", step=msg.n_beams, data=msg.image)
+        _set_stamp(raw, stamp_ns)
+        geometry = {"range_min_m": msg.range_min_m, "range_max_m": msg.range_max_m,
+                    "bearings_rad": list(msg.bearings_rad)}
+        return raw.SerializeToString(deterministic=True), {
+            SONAR_GEOMETRY_KEY: json.dumps(geometry, separators=(",", ":"))}
+
+    @classmethod
+    def from_record(cls, data: bytes, metadata: dict[str, str]) -> bytes:
+        """The bus payload of a recorded RawImage and its channel's geometry."""
+        raw = RawImage()
+        try:
+            raw.ParseFromString(data)
+            geometry = json.loads(metadata[SONAR_GEOMETRY_KEY])
+        except Exception as exc:  # DecodeError, KeyError, JSONDecodeError
+            raise MessageError(f"recorded sonar image does not decode: {exc!r}") from exc
+        return cls(range_min_m=geometry["range_min_m"], range_max_m=geometry["range_max_m"],
+                   n_bins=raw.height, n_beams=raw.width,
+                   bearings_rad=tuple(geometry["bearings_rad"]), image=raw.data).encode()
+
+
+SONAR_GEOMETRY_KEY = "vmnav.sonar_geometry"
 
 
 # ---------------------------------------------------------------------------------------------

@@ -16,16 +16,22 @@ from pathlib import Path
 from typing import Any
 
 from mcap.exceptions import McapError
-from mcap.records import Channel, DataEnd, Footer, Message, Metadata, Schema
+from mcap.records import Attachment, Channel, DataEnd, Footer, Message, Metadata, Schema
 from mcap.stream_reader import StreamReader
 from mcap.writer import CompressionType, Writer
 
 from vmnav.shared import __version__, topics
 from vmnav.shared.bus import Envelope
-from vmnav.shared.errors import RecordingError
+from vmnav.shared.errors import RecordingError, UnknownTopicError
+from vmnav.shared.messages import ProtoMessage
 
 MAGIC = b"\x89MCAP0\r\n"
 PROFILE = "vmnav"
+FORMAT_KEY = "vmnav.format"
+FORMAT_VERSION = 2
+"""Recording format. 1: every sensor message JSON (no `vmnav.format` record). 2: truth, DVL, IMU
+as vmnav protobuf, the sonar as foxglove.RawImage with its geometry in the channel metadata, the
+`viz/*` topics. Format 1 files are read by converting their JSON payloads."""
 _COMPRESSION = {"zstd": CompressionType.ZSTD, "lz4": CompressionType.LZ4,
                 "none": CompressionType.NONE}
 
@@ -52,29 +58,34 @@ class RecordingWriter:
         )
         self._writer.start(profile=PROFILE, library=f"vmnav/{__version__}")
         self._schemas: dict[str, int] = {}
-        self._channels: dict[tuple[str, str], int] = {}
+        self._channels: dict[tuple[str, str, str], int] = {}
         self.count = 0
+        self._writer.add_metadata(FORMAT_KEY, {"version": str(FORMAT_VERSION)})
         for name, data in (metadata or {}).items():
             self._writer.add_metadata(name, data)
         self._closed = False
 
-    def _channel(self, topic: str, publisher: str) -> int:
-        cid = self._channels.get((topic, publisher))
+    def _channel(self, topic: str, publisher: str, extra: dict[str, str]) -> int:
+        """One channel per (topic, publisher, what the stored form needs in the metadata)."""
+        ckey = (topic, publisher, json.dumps(extra, sort_keys=True))
+        cid = self._channels.get(ckey)
         if cid is None:
-            schema = topics.message_type(topic).schema()
+            schema = topics.message_type(topic).record_schema()
             sid = self._schemas.get(schema.name)
             if sid is None:
                 sid = self._writer.register_schema(schema.name, schema.encoding, schema.data)
                 self._schemas[schema.name] = sid
             cid = self._writer.register_channel(
-                topics.channel(topic), schema.message_encoding, sid, {"publisher": publisher}
+                topics.channel(topic), schema.message_encoding, sid,
+                {"publisher": publisher, **extra},
             )
-            self._channels[(topic, publisher)] = cid
+            self._channels[ckey] = cid
         return cid
 
     def write(self, env: Envelope) -> None:
-        cid = self._channel(env.topic, env.publisher)
-        self._writer.add_message(cid, env.stamp_ns, env.payload, env.stamp_ns, max(env.seq, 0))
+        data, extra = topics.message_type(env.topic).to_record(env.payload, env.stamp_ns)
+        cid = self._channel(env.topic, env.publisher, extra)
+        self._writer.add_message(cid, env.stamp_ns, data, env.stamp_ns, max(env.seq, 0))
         self.count += 1
 
     def close(self) -> None:
@@ -212,6 +223,8 @@ def scan(path: Path, allow_truncated: bool = False) -> Iterator[tuple[Channel, M
             channels[rec.id] = rec
         elif isinstance(rec, Message):
             yield channels[rec.channel_id], rec
+        elif isinstance(rec, Metadata) and rec.name == FORMAT_KEY:
+            _check_format(path, rec.metadata)
         elif isinstance(rec, Footer):
             complete = True
         elif isinstance(rec, _Truncated):
@@ -223,12 +236,35 @@ def scan(path: Path, allow_truncated: bool = False) -> Iterator[tuple[Channel, M
         )
 
 
+def _check_format(path: Path, metadata: dict[str, str]) -> None:
+    version = metadata.get("version", "?")
+    if not version.isdigit() or int(version) > FORMAT_VERSION:
+        raise RecordingError(
+            f"{path}: recording format {version} is newer than this vmnav reads "
+            f"(format {FORMAT_VERSION} and older): use the vmnav that wrote it"
+        )
+
+
+def bus_payload(topic: str, channel: Channel, data: bytes) -> bytes:
+    """The payload as it travelled on the bus, of a message stored on `channel` (either format:
+    format 1 stored sensors as JSON, format 2 stores some messages in a Foxglove schema)."""
+    try:
+        cls = topics.message_type(topic)
+    except UnknownTopicError:
+        return data  # not a vmnav topic: kept as it is
+    if channel.message_encoding == "json" and issubclass(cls, ProtoMessage):
+        return cls.from_legacy_json(data)
+    return cls.from_record(data, channel.metadata)
+
+
 def iter_envelopes(path: Path, allow_truncated: bool = False) -> Iterator[Envelope]:
+    """Every message of a recording as the envelope the bus carried, in file order."""
     for ch, msg in scan(path, allow_truncated):
+        topic = topics.topic_of_channel(ch.topic)
         yield Envelope(
-            topics.topic_of_channel(ch.topic),
+            topic,
             msg.log_time,
-            bytes(msg.data),
+            bus_payload(topic, ch, bytes(msg.data)),
             ch.metadata.get("publisher", ""),
             msg.sequence,
         )
@@ -262,6 +298,8 @@ def inspect(path: Path, allow_truncated: bool = False) -> RecordingInfo:
                                                                          rec.log_time)
             info.end_ns = rec.log_time if info.end_ns is None else max(info.end_ns, rec.log_time)
         elif isinstance(rec, Metadata):
+            if rec.name == FORMAT_KEY:
+                _check_format(path, rec.metadata)
             info.metadata[rec.name] = dict(rec.metadata)
         elif isinstance(rec, DataEnd | Footer):
             info.truncated = False
@@ -294,3 +332,62 @@ def payload_digest(path: Path, include_timing: bool = False) -> str:
         h.update(len(head).to_bytes(4, "little") + head)
         h.update(len(e.payload).to_bytes(8, "little") + e.payload)
     return h.hexdigest()
+
+
+# ---------------------------------------------------------------------------------------------
+# Recovering a recording whose writer died
+
+
+@dataclass
+class Recovered:
+    out: Path
+    messages: int  # messages kept
+    complete: bool  # the input had its footer: nothing was lost
+    end_ns: int | None  # the stamp of the last message kept
+    bytes_read: int  # the size of the input
+    why: str = ""  # where the input broke off
+
+    def to_json(self) -> dict[str, Any]:
+        return {"out": str(self.out), "messages": self.messages, "complete": self.complete,
+                "end_s": None if self.end_ns is None else self.end_ns / 1e9,
+                "input_bytes": self.bytes_read, "truncated_at": self.why}
+
+
+def recover(path: Path, out: Path) -> Recovered:
+    """Rewrite `path`, cut short by a writer that died, into a finished and indexed MCAP at `out`:
+    every schema, channel, metadata record, attachment and message up to the last complete
+    record (a chunk cut off in the middle is dropped whole). Payloads are copied unchanged."""
+    _check_file(path)
+    if Path(out).resolve() == Path(path).resolve():
+        raise RecordingError(f"{out}: the recovered file must not overwrite its input")
+    size = Path(path).stat().st_size
+    with open(out, "wb") as f:
+        writer = Writer(f, compression=CompressionType.ZSTD)
+        writer.start(profile=PROFILE, library=f"vmnav/{__version__} (recovered)")
+        schema_ids: dict[int, int] = {}
+        channel_ids: dict[int, int] = {}
+        kept, last, complete, why = 0, None, False, ""
+        for rec in _records(path):
+            if isinstance(rec, Schema) and rec.id not in schema_ids:
+                schema_ids[rec.id] = writer.register_schema(rec.name, rec.encoding, rec.data)
+            elif isinstance(rec, Channel) and rec.id not in channel_ids:
+                channel_ids[rec.id] = writer.register_channel(
+                    rec.topic, rec.message_encoding, schema_ids.get(rec.schema_id, 0),
+                    dict(rec.metadata))
+            elif isinstance(rec, Message):
+                writer.add_message(channel_ids[rec.channel_id], rec.log_time, rec.data,
+                                   rec.publish_time, rec.sequence)
+                kept += 1
+                last = rec.log_time if last is None else max(last, rec.log_time)
+            elif isinstance(rec, Metadata):
+                writer.add_metadata(rec.name, dict(rec.metadata))
+            elif isinstance(rec, Attachment):
+                writer.add_attachment(rec.log_time, rec.create_time, rec.name, rec.media_type,
+                                      rec.data)
+            elif isinstance(rec, Footer):
+                complete = True
+            elif isinstance(rec, _Truncated):
+                why = rec.why
+                break
+        writer.finish()
+    return Recovered(Path(out), kept, complete, last, size, why)

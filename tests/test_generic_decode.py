@@ -40,8 +40,7 @@ with open(sys.argv[1], "rb") as f:
     reader = make_reader(f, decoder_factories=[ProtobufDecoderFactory(), JsonDecoderFactory()])
     for schema, channel, message, decoded in reader.iter_decoded_messages():
         if channel.message_encoding == "protobuf":
-            assert decoded.DESCRIPTOR.full_name == schema.name
-            assert decoded.ByteSize() > 0
+            assert decoded.DESCRIPTOR.full_name == schema.name  # all-zero fields: 0 bytes
         else:
             assert isinstance(decoded, dict) and decoded
         counts[channel.topic] = counts.get(channel.topic, 0) + 1

@@ -74,16 +74,58 @@ def test_json_payload_validates_against_its_schema(topic):
 
 
 def test_json_schema_rejects_a_wrong_payload():
-    schema = json.loads(m.Truth.schema().data)
+    schema = json.loads(m.Goal.schema().data)
     with pytest.raises(jsonschema.ValidationError):
         jsonschema.validate({"x_m": "north"}, schema)
 
 
 def test_decode_of_garbage_is_a_message_error():
     with pytest.raises(m.MessageError):
-        m.Truth.decode(b"{not json")
+        m.Goal.decode(b"{not json")
     with pytest.raises(m.MessageError):
         m.VirtualMap.decode(b"\xff\xff\xff")
+    with pytest.raises(m.MessageError):
+        m.Truth.decode(b"\xff\xff\xff")
+
+
+@pytest.mark.parametrize("topic", [topics.SIM_TRUTH, topics.DVL, topics.IMU, topics.SONAR])
+def test_sensor_messages_are_vmnav_protobuf_with_their_fields(topic):
+    msg = sample_messages()[topic]
+    schema = msg.schema()
+    assert (schema.encoding, schema.message_encoding) == ("protobuf", "protobuf")
+    assert schema.name == "vmnav." + type(msg).__name__
+    back = type(msg).decode(msg.encode())
+    assert back == msg  # every field, with its Python type (tuples stay tuples)
+
+
+def test_sonar_is_recorded_as_a_raw_image_and_comes_back_byte_for_byte():
+    from foxglove_schemas_protobuf.RawImage_pb2 import RawImage
+
+    sonar = sample_messages()[topics.SONAR]
+    stored, meta = m.SonarImage.to_record(sonar.encode(), 1_500_000_000)
+    raw = RawImage.FromString(stored)
+    assert (raw.width, raw.height, raw.encoding, raw.step) == (2, 3, "mono8", 2)
+    assert raw.data == sonar.image and raw.timestamp.seconds == 1 and raw.frame_id == "sonar"
+    assert m.SonarImage.record_schema().name == "foxglove.RawImage"
+    assert m.SonarImage.from_record(stored, meta) == sonar.encode()
+
+
+def test_sonar_payload_is_raw_bytes_not_base64():
+    sonar = m.SonarImage(range_min_m=0.5, range_max_m=30.0, n_bins=150, n_beams=128,
+                         bearings_rad=tuple(np.linspace(-1.1, 1.1, 128)),
+                         image=bytes(150 * 128))
+    assert len(sonar.encode()) < 150 * 128 + 128 * 8 + 64
+
+
+def test_format_1_json_sensor_payloads_convert_to_the_new_encoding():
+    old = json.dumps({"range_min_m": 0.5, "range_max_m": 30.0, "n_bins": 3, "n_beams": 2,
+                      "bearings_rad": [-1.1, 1.1], "image": "AAECAwQF"}).encode()
+    assert m.SonarImage.from_legacy_json(old) == sample_messages()[topics.SONAR].encode()
+    truth = b'{"x_m":1.0,"y_m":-2.0,"yaw_rad":0.3,"u_mps":1.2,"v_mps":0.1,"r_radps":0.01,' \
+            b'"collided":false}'
+    assert m.Truth.from_legacy_json(truth) == sample_messages()[topics.SIM_TRUTH].encode()
+    with pytest.raises(m.MessageError):
+        m.Truth.from_legacy_json(b'{"x_m": 1.0, "depth_m": 3}')
 
 
 def test_virtual_map_keeps_covariances_and_log_det():
