@@ -49,18 +49,18 @@ def load_run(path: Path, allow_truncated: bool = False) -> RunData:
     collided = False
     for env in iter_envelopes(path, allow_truncated):
         if env.topic == topics.SIM_TRUTH:
-            m = json.loads(env.payload)
-            truth.append((env.stamp_ns, m["x_m"], m["y_m"], m["yaw_rad"]))
-            collided |= bool(m.get("collided"))
+            tr = env.decode()
+            truth.append((env.stamp_ns, tr.x_m, tr.y_m, tr.yaw_rad))
+            collided |= tr.collided
         elif env.topic == topics.SLAM_POSE:
             m = json.loads(env.payload)
             est.append((env.stamp_ns, m["x_m"], m["y_m"], m["yaw_rad"]))
         elif env.topic == topics.DVL:
-            m = json.loads(env.payload)
-            dvl.append((env.stamp_ns, m["u_mps"], m["v_mps"]))
+            d = env.decode()
+            dvl.append((env.stamp_ns, d.u_mps, d.v_mps))
         elif env.topic == topics.IMU:
-            m = json.loads(env.payload)
-            imu.append((env.stamp_ns, m["yaw_rad"], m["yaw_rate_radps"]))
+            i = env.decode()
+            imu.append((env.stamp_ns, i.yaw_rad, i.yaw_rate_radps))
         elif env.topic == topics.SONAR:
             sonar_t.append(env.stamp_ns)
 

@@ -56,6 +56,10 @@ class RecorderConfig(_Section):
         1 << 20, gt=0, description="MCAP chunk size; a killed recorder keeps every closed chunk"
     )
     compression: str = Field("zstd", pattern="^(zstd|lz4|none)$")
+    viz: bool = Field(True, description="also record the Foxglove-native viz/* topics")
+    viz_graph_period_s: float = Field(
+        10.0, ge=0, description="simulated seconds between viz/keyframes and 95 % ellipses"
+    )
 
 
 class ToyConfig(_Section):

@@ -25,10 +25,14 @@ from functools import cache
 from typing import Annotated, Any, ClassVar, Literal, NamedTuple, Self
 
 import numpy as np
+from foxglove_schemas_protobuf.FrameTransforms_pb2 import FrameTransforms
 from foxglove_schemas_protobuf.Grid_pb2 import Grid
 from foxglove_schemas_protobuf.PackedElementField_pb2 import PackedElementField
 from foxglove_schemas_protobuf.PointCloud_pb2 import PointCloud
+from foxglove_schemas_protobuf.PoseInFrame_pb2 import PoseInFrame
+from foxglove_schemas_protobuf.PosesInFrame_pb2 import PosesInFrame
 from foxglove_schemas_protobuf.RawImage_pb2 import RawImage
+from foxglove_schemas_protobuf.SceneUpdate_pb2 import SceneUpdate
 from mcap_protobuf.schema import build_file_descriptor_set
 from pydantic import BaseModel, BeforeValidator, ConfigDict, PlainSerializer, WithJsonSchema
 
@@ -564,6 +568,31 @@ class Timing(JsonMessage):
     SCHEMA_NAME: ClassVar[str] = "vmnav.Timing"
     name: str
     wall_s: float
+
+
+class FoxgloveView(ProtoMessage):
+    """A message in one of Foxglove's schemas, made for viewers (`shared/viz.py`): `proto` is the
+    Foxglove protobuf message itself."""
+
+    def __init__(self, proto: Any) -> None:
+        self.proto = proto
+
+    def to_proto(self) -> Any:
+        return self.proto
+
+    @classmethod
+    def from_proto(cls, proto: Any) -> Self:
+        return cls(proto)
+
+
+def _view(proto_cls: Any) -> type[FoxgloveView]:
+    return type(proto_cls.DESCRIPTOR.name, (FoxgloveView,), {"PROTO": proto_cls})
+
+
+PoseInFrameView = _view(PoseInFrame)
+PosesInFrameView = _view(PosesInFrame)
+FrameTransformsView = _view(FrameTransforms)
+SceneUpdateView = _view(SceneUpdate)
 
 
 class Blob(JsonMessage):

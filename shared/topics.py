@@ -29,6 +29,12 @@ CANDIDATES = "planner/candidates"
 PATH = "planner/path"
 STATUS = "mission/status"
 BENCH_BLOB = "bench/blob"
+# Foxglove-native views the recorder and the live server derive (shared/viz.py)
+VIZ_TRUTH = "viz/truth"
+VIZ_ESTIMATE = "viz/estimate"
+VIZ_TF = "viz/tf"
+VIZ_KEYFRAMES = "viz/keyframes"
+VIZ_SCENE = "viz/scene"
 
 TIMING_SUFFIX = "timing"
 
@@ -50,6 +56,11 @@ _TYPES: dict[str, type] = {
     PATH: m.PlannedPath,
     STATUS: m.MissionStatus,
     BENCH_BLOB: m.Blob,
+    VIZ_TRUTH: m.PoseInFrameView,
+    VIZ_ESTIMATE: m.PoseInFrameView,
+    VIZ_TF: m.FrameTransformsView,
+    VIZ_KEYFRAMES: m.PosesInFrameView,
+    VIZ_SCENE: m.SceneUpdateView,
 }
 
 

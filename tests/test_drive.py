@@ -3,7 +3,6 @@ recordings against truth, route following, collisions, dead-reckoning drift, det
 
 from __future__ import annotations
 
-import json
 from pathlib import Path
 
 import numpy as np
@@ -44,7 +43,7 @@ def pool_run(tmp_path_factory):
 
 
 def _truth_at(envs, stamps):
-    truth = [(e.stamp_ns, json.loads(e.payload)) for e in envs if e.topic == "sim/truth"]
+    truth = [(e.stamp_ns, vars(e.decode())) for e in envs if e.topic == "sim/truth"]
     t = np.array([s for s, _ in truth])
     idx = np.clip(np.searchsorted(t, stamps), 0, len(t) - 1)
     assert np.all(t[idx] - stamps <= 20_000_000)  # the truth sample at or just after
@@ -67,7 +66,7 @@ def test_dvl_and_imu_noise_match_the_config(pool_run):
     envs = list(iter_envelopes(path))
     dvl = [e for e in envs if e.topic == "sensors/dvl"]
     truth = _truth_at(envs, np.array([e.stamp_ns for e in dvl]))
-    pairs = [(json.loads(e.payload), t) for e, t in zip(dvl, truth, strict=True)]
+    pairs = [(vars(e.decode()), t) for e, t in zip(dvl, truth, strict=True)]
     du = np.array([m["u_mps"] - t["u_mps"] for m, t in pairs])
     dv = np.array([m["v_mps"] - t["v_mps"] for m, t in pairs])
     for residual in (du, dv):
@@ -75,7 +74,7 @@ def test_dvl_and_imu_noise_match_the_config(pool_run):
         assert abs(np.mean(residual)) < 0.01
     imu = [e for e in envs if e.topic == "sensors/imu"]
     truth = _truth_at(envs, np.array([e.stamp_ns for e in imu]))
-    dyaw = np.array([wrap_angle(json.loads(e.payload)["yaw_rad"] - t["yaw_rad"])
+    dyaw = np.array([wrap_angle(vars(e.decode())["yaw_rad"] - t["yaw_rad"])
                      for e, t in zip(imu, truth, strict=True)])
     assert np.std(dyaw) == pytest.approx(cfg.sim.imu.sigma_yaw_rad, rel=0.10)
 

@@ -49,7 +49,29 @@ def sample_messages() -> dict[str, object]:
         topics.STATUS: m.MissionStatus(state="running", distance_m=12.0, distance_to_goal_m=80.0),
         topics.timing("planner"): m.Timing(name="utility", wall_s=0.0012),
         topics.BENCH_BLOB: m.Blob(index=3, data=b"\x00\xff" * 8),
+        **viz_samples(),
     }
+
+
+def viz_samples() -> dict[str, object]:
+    """The viz/* messages a short mission's inputs give (shared/viz.py)."""
+    from vmnav.shared.bus import Envelope
+    from vmnav.shared.viz import Viz
+    from vmnav.shared.world import load_world
+
+    cov = (0.1, 0.0, 0.0, 0.0, 0.1, 0.0, 0.0, 0.0, 0.01)
+    path = ((0.0, 0.0), (5.0, 1.0), (9.5, 2.0))
+    inputs = [
+        (topics.SIM_TRUTH, m.Truth(x_m=1.0, y_m=-2.0, yaw_rad=0.3, u_mps=1.2, v_mps=0.1,
+                                   r_radps=0.01)),
+        (topics.SLAM_POSE, m.PoseEstimate(x_m=1.0, y_m=2.0, yaw_rad=0.1, covariance=cov)),
+        (topics.SLAM_GRAPH, m.PoseGraph(keys=(0,), stamps_ns=(0,), poses=((0, 0, 0),),
+                                        covariances=(cov,), factors=())),
+        (topics.PATH, m.PlannedPath(replan=1, kind="sd", waypoint=(9.5, 2.0), path=path)),
+    ]
+    viz = Viz(load_world("marina"), 100_000_000, 0)
+    outs = viz.feed([Envelope.wrap(t, 0, msg) for t, msg in inputs])
+    return {e.topic: e.decode() for e in outs}
 
 
 def test_every_topic_of_the_design_has_a_sample():
@@ -126,6 +148,13 @@ def test_format_1_json_sensor_payloads_convert_to_the_new_encoding():
     assert m.Truth.from_legacy_json(truth) == sample_messages()[topics.SIM_TRUTH].encode()
     with pytest.raises(m.MessageError):
         m.Truth.from_legacy_json(b'{"x_m": 1.0, "depth_m": 3}')
+
+
+def test_viz_topics_are_foxglove_schemas():
+    for topic, msg in viz_samples().items():
+        assert msg.schema().name.startswith("foxglove."), topic
+    assert set(viz_samples()) == {topics.VIZ_TRUTH, topics.VIZ_ESTIMATE, topics.VIZ_TF,
+                                  topics.VIZ_KEYFRAMES, topics.VIZ_SCENE}
 
 
 def test_virtual_map_keeps_covariances_and_log_det():

@@ -5,6 +5,7 @@ from __future__ import annotations
 from vmnav.services.recorder.core import Recorder
 from vmnav.shared.errors import ConfigError
 from vmnav.shared.recording import RecordingWriter
+from vmnav.shared.viz import Viz, viz_for
 from vmnav.shared.wiring import RunContext
 
 
@@ -13,4 +14,5 @@ def make(name: str, ctx: RunContext) -> Recorder:
         raise ConfigError("the recorder needs a recording path (--record FILE)")
     cfg = ctx.config.recorder
     writer = RecordingWriter(ctx.recording, ctx.metadata, cfg.chunk_size_bytes, cfg.compression)
-    return Recorder(name, writer)
+    viz: Viz | None = viz_for(ctx.config, ctx.services) if cfg.viz else None
+    return Recorder(name, writer, viz)

@@ -1,0 +1,237 @@
+"""Foxglove-native views of a run, derived from its messages: the `viz/*` topics.
+
+vmnav's own messages stay what the services exchange (a pose with its covariance, a graph with its
+factors, candidates with their utility terms); Foxglove's 3D panel draws only its own schemas. So
+the recorder, and the live server, derive from what they receive:
+
+| topic | schema | from |
+| --- | --- | --- |
+| `viz/truth` | foxglove.PoseInFrame | `sim/truth`, one per tick |
+| `viz/estimate` | foxglove.PoseInFrame | `slam/pose` |
+| `viz/tf` | foxglove.FrameTransforms | `slam/pose`: map -> base_link, base_link -> sonar |
+| `viz/keyframes` | foxglove.PosesInFrame | `slam/graph` |
+| `viz/scene` | foxglove.SceneUpdate | the world's structures (once), `mission/goal`, |
+| | | `planner/path`, `planner/candidates` (with utilities), `slam/graph` (95 % ellipses) |
+
+Each SceneUpdate carries only the entities that changed (ids `structures`, `goal`, `path`,
+`candidates`, `ellipses`), so a viewer keeps the rest. The derivation is a pure function of the
+messages in order: a recording's `viz/*` topics are as deterministic as the rest.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Iterable, Sequence
+from typing import Any
+
+import numpy as np
+from foxglove_schemas_protobuf.Color_pb2 import Color
+from foxglove_schemas_protobuf.FrameTransforms_pb2 import FrameTransforms
+from foxglove_schemas_protobuf.LinePrimitive_pb2 import LinePrimitive
+from foxglove_schemas_protobuf.Point3_pb2 import Point3
+from foxglove_schemas_protobuf.PoseInFrame_pb2 import PoseInFrame
+from foxglove_schemas_protobuf.PosesInFrame_pb2 import PosesInFrame
+from foxglove_schemas_protobuf.SceneEntity_pb2 import SceneEntity
+from foxglove_schemas_protobuf.SceneUpdate_pb2 import SceneUpdate
+
+from vmnav.shared import topics
+from vmnav.shared.bus import Envelope
+from vmnav.shared.messages import SONAR_FRAME, _pose_xy_yaw, _set_stamp
+
+MAP, BASE = "map", "base_link"
+CHI2_2DOF_95 = 5.991  # chi-square 0.95 quantile, 2 degrees of freedom: the 95 % ellipse
+ELLIPSE_POINTS = 24
+PUBLISHER = "viz"
+
+_STRUCTURE = Color(r=0.55, g=0.55, b=0.6, a=1.0)
+_PATH = Color(r=0.1, g=0.8, b=0.2, a=1.0)
+_CANDIDATE = Color(r=0.9, g=0.6, b=0.1, a=0.7)
+_CHOSEN = Color(r=1.0, g=0.3, b=0.1, a=1.0)
+_GOAL = Color(r=0.9, g=0.1, b=0.9, a=1.0)
+_ELLIPSE = Color(r=0.2, g=0.5, b=1.0, a=0.8)
+
+
+def _pts(xy: Iterable[Sequence[float]]) -> list[Point3]:
+    return [Point3(x=float(p[0]), y=float(p[1]), z=0.0) for p in xy]
+
+
+def _line(xy: Iterable[Sequence[float]], color: Color, kind: int = LinePrimitive.LINE_STRIP,
+          thickness: float = 0.3) -> LinePrimitive:
+    line = LinePrimitive(type=kind, thickness=thickness, color=color, points=_pts(xy))
+    line.pose.orientation.w = 1.0
+    return line
+
+
+def _text(entity: SceneEntity, x: float, y: float, text: str, color: Color) -> None:
+    t = entity.texts.add(billboard=True, font_size=14.0, scale_invariant=True, color=color,
+                         text=text)
+    t.pose.position.x, t.pose.position.y, t.pose.position.z = x, y, 1.0
+    t.pose.orientation.w = 1.0
+
+
+def ellipse_xy(x: float, y: float, cov_xy: np.ndarray, n: int = ELLIPSE_POINTS) -> np.ndarray:
+    """The 95 % confidence ellipse of a 2x2 position covariance, as n points."""
+    vals, vecs = np.linalg.eigh(np.asarray(cov_xy, dtype=float).reshape(2, 2))
+    axes = np.sqrt(np.maximum(vals, 0.0) * CHI2_2DOF_95)
+    a = np.linspace(0.0, 2 * math.pi, n, endpoint=False)
+    unit = np.stack([np.cos(a) * axes[0], np.sin(a) * axes[1]])
+    return (vecs @ unit).T + (x, y)
+
+
+class Viz:
+    """Feeds on a run's envelopes in order, returns the `viz/*` envelopes they give."""
+
+    def __init__(self, world: Any | None, tick_ns: int, graph_period_ns: int,
+                 tf_from_truth: bool = False) -> None:
+        self.world, self.tick_ns, self.graph_period_ns = world, tick_ns, graph_period_ns
+        self.tf_from_truth = tf_from_truth  # no SLAM in the run: base_link is the true pose
+        self._seq: dict[str, int] = {}
+        self._started = False
+        self._last_truth_tick = -1
+        self._last_graph_ns: int | None = None
+        self._ellipses: dict[int, bytes] = {}
+
+    def _out(self, topic: str, stamp_ns: int, proto: Any) -> Envelope:
+        seq = self._seq.get(topic, 0)
+        self._seq[topic] = seq + 1
+        return Envelope(topic, stamp_ns, proto.SerializeToString(deterministic=True),
+                        PUBLISHER, seq)
+
+    def feed(self, envs: Iterable[Envelope]) -> list[Envelope]:
+        out: list[Envelope] = []
+        for env in envs:
+            if not self._started:
+                self._started = True
+                if self.world is not None:
+                    out.append(self._scene(env.stamp_ns, [self._structures(env.stamp_ns)]))
+            handler = _HANDLERS.get(env.topic)
+            if handler is not None:
+                out += handler(self, env)
+        return out
+
+    # -- poses ---------------------------------------------------------------------------------
+
+    def _pose(self, stamp_ns: int, x: float, y: float, yaw: float) -> PoseInFrame:
+        msg = PoseInFrame(frame_id=MAP)
+        _set_stamp(msg, stamp_ns)
+        _pose_xy_yaw(msg.pose, x, y, yaw)
+        return msg
+
+    def _truth(self, env: Envelope) -> list[Envelope]:
+        tick = env.stamp_ns // self.tick_ns
+        if tick == self._last_truth_tick:
+            return []
+        self._last_truth_tick = tick
+        t = env.decode()
+        out = [self._out(topics.VIZ_TRUTH, env.stamp_ns,
+                         self._pose(env.stamp_ns, t.x_m, t.y_m, t.yaw_rad))]
+        if self.tf_from_truth:
+            out.append(self._tf(env.stamp_ns, t.x_m, t.y_m, t.yaw_rad))
+        return out
+
+    def _estimate(self, env: Envelope) -> list[Envelope]:
+        p = env.decode()
+        return [self._out(topics.VIZ_ESTIMATE, env.stamp_ns,
+                          self._pose(env.stamp_ns, p.x_m, p.y_m, p.yaw_rad)),
+                self._tf(env.stamp_ns, p.x_m, p.y_m, p.yaw_rad)]
+
+    def _tf(self, stamp_ns: int, x: float, y: float, yaw: float) -> Envelope:
+        tf = FrameTransforms()
+        for parent, child, xyyaw in ((MAP, BASE, (x, y, yaw)),
+                                     (BASE, SONAR_FRAME, (0.0, 0.0, 0.0))):
+            t = tf.transforms.add(parent_frame_id=parent, child_frame_id=child)
+            _set_stamp(t, stamp_ns)
+            t.translation.x, t.translation.y = xyyaw[0], xyyaw[1]
+            t.rotation.z, t.rotation.w = math.sin(xyyaw[2] / 2), math.cos(xyyaw[2] / 2)
+        return self._out(topics.VIZ_TF, stamp_ns, tf)
+
+    # -- the scene -----------------------------------------------------------------------------
+
+    def _entity(self, stamp_ns: int, name: str) -> SceneEntity:
+        e = SceneEntity(frame_id=MAP, id=name)
+        _set_stamp(e, stamp_ns)
+        return e
+
+    def _scene(self, stamp_ns: int, entities: list[SceneEntity]) -> Envelope:
+        return self._out(topics.VIZ_SCENE, stamp_ns, SceneUpdate(entities=entities))
+
+    def _structures(self, stamp_ns: int) -> SceneEntity:
+        e = self._entity(stamp_ns, "structures")
+        for shape in self.world.shapes():
+            e.lines.append(_line(shape.exterior.coords, _STRUCTURE, thickness=0.2))
+        return e
+
+    def _goal(self, env: Envelope) -> list[Envelope]:
+        g = env.decode()
+        e = self._entity(env.stamp_ns, "goal")
+        circle = [(g.x_m + g.tolerance_m * math.cos(a), g.y_m + g.tolerance_m * math.sin(a))
+                  for a in np.linspace(0, 2 * math.pi, ELLIPSE_POINTS, endpoint=False)]
+        e.lines.append(_line(circle, _GOAL, LinePrimitive.LINE_LOOP))
+        _text(e, g.x_m, g.y_m, "goal", _GOAL)
+        return [self._scene(env.stamp_ns, [e])]
+
+    def _path(self, env: Envelope) -> list[Envelope]:
+        p = env.decode()
+        e = self._entity(env.stamp_ns, "path")
+        e.metadata.add(key="replan", value=str(p.replan))
+        e.metadata.add(key="kind", value=p.kind)
+        e.metadata.add(key="trigger", value=p.trigger)
+        if p.path:
+            e.lines.append(_line(p.path, _PATH, thickness=0.5))
+        return [self._scene(env.stamp_ns, [e])]
+
+    def _candidates(self, env: Envelope) -> list[Envelope]:
+        c = env.decode()
+        e = self._entity(env.stamp_ns, "candidates")
+        for i, cand in enumerate(c.candidates):
+            chosen = i == c.chosen
+            color = _CHOSEN if chosen else _CANDIDATE
+            if cand.path:
+                e.lines.append(_line(cand.path, color, thickness=0.35 if chosen else 0.2))
+            _text(e, cand.waypoint[0], cand.waypoint[1],
+                  f"{cand.kind} U={cand.utility:.1f}{' *' if chosen else ''}", color)
+        return [self._scene(env.stamp_ns, [e])]
+
+    def _graph(self, env: Envelope) -> list[Envelope]:
+        if (self._last_graph_ns is not None
+                and env.stamp_ns - self._last_graph_ns < self.graph_period_ns):
+            return []
+        self._last_graph_ns = env.stamp_ns
+        g = env.decode()
+        poses = PosesInFrame(frame_id=MAP)
+        _set_stamp(poses, env.stamp_ns)
+        changed = False
+        lines = []
+        for key, pose, cov in zip(g.keys, g.poses, g.covariances, strict=True):
+            _pose_xy_yaw(poses.poses.add(), *pose)
+            c = np.asarray(cov, dtype=float).reshape(3, 3)[:2, :2]
+            xy = np.round(ellipse_xy(pose[0], pose[1], c), 2)
+            changed |= self._ellipses.get(key) != xy.tobytes()
+            self._ellipses[key] = xy.tobytes()
+            lines.append(xy)
+        out = [self._out(topics.VIZ_KEYFRAMES, env.stamp_ns, poses)]
+        if changed:
+            e = self._entity(env.stamp_ns, "ellipses")
+            for xy in lines:
+                e.lines.append(_line(xy, _ELLIPSE, LinePrimitive.LINE_LOOP, thickness=0.1))
+            out.append(self._scene(env.stamp_ns, [e]))
+        return out
+
+
+_HANDLERS = {
+    topics.SIM_TRUTH: Viz._truth,
+    topics.SLAM_POSE: Viz._estimate,
+    topics.GOAL: Viz._goal,
+    topics.PATH: Viz._path,
+    topics.CANDIDATES: Viz._candidates,
+    topics.SLAM_GRAPH: Viz._graph,
+}
+
+
+def viz_for(config: Any, services: Sequence[str]) -> Viz:
+    """The Viz of a run: the world's structures when the run simulates a world."""
+    from vmnav.shared.world import load_world
+
+    world = load_world(config.mission.world) if "sim" in services else None
+    return Viz(world, config.run.tick_ns, round(config.recorder.viz_graph_period_s * 1e9),
+               tf_from_truth="slam" not in services)
