@@ -16,6 +16,7 @@ import typer
 from rich.console import Console
 from rich.table import Table
 
+from vmnav.cli.live import FoxgloveOpt
 from vmnav.shared import __version__
 from vmnav.shared.errors import VmnavError
 
@@ -142,7 +143,7 @@ def _run_with_progress(graph_name, services, cfg, runner, record,  # type: ignor
                        run_id=None, spawn=True):
     from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn
 
-    from vmnav.shared.runs import launch
+    from vmnav.cli.live import launch_watched as launch
 
     total = cfg.run.max_sim_time_s
     with Progress(TextColumn("[bold]{task.description}"), BarColumn(),
@@ -206,6 +207,7 @@ def drive(
     run_id: RunIdOpt = None,
     zenoh_config: ZenohConfigOpt = None,
     spawn: SpawnOpt = True,
+    foxglove: FoxgloveOpt = None,
 ) -> None:
     """Drive a route of ENV in closed loop (sim + guidance/control) and record it."""
     import numpy as np
@@ -304,6 +306,7 @@ def explore(
     max_sim_time: MaxSimOpt = 3600.0,
     config: ConfigOpt = None,
     json_out: JsonSummaryOpt = False,
+    foxglove: FoxgloveOpt = None,
 ) -> None:
     """The prior exploration: drive ENV's exploration route with sonar SLAM in the loop
     (guidance on slam/pose), record it, and report SLAM against the recorded truth."""
@@ -367,6 +370,7 @@ def mission(
     run_id: RunIdOpt = None,
     zenoh_config: ZenohConfigOpt = None,
     spawn: SpawnOpt = True,
+    foxglove: FoxgloveOpt = None,
 ) -> None:
     """Plan and drive to a goal of ENV under uncertainty, starting SLAM and the virtual map from
     a prior exploration; record it, draw it (PNG beside the recording) and report it.
@@ -713,10 +717,12 @@ def replay(
                                                       f"[default: {DEFAULT_ENDPOINT}]")] = None,
     zenoh_config: Annotated[Path | None, typer.Option(help="Zenoh JSON5 config file")] = None,
     wait: Annotated[float, typer.Option(help="seconds to wait for a subscriber")] = 10.0,
+    foxglove: FoxgloveOpt = None,
 ) -> None:
     """Republish a recording on Zenoh in stamp order."""
     from rich.progress import Progress
 
+    from vmnav.cli.live import replay_watched
     from vmnav.shared.recording import inspect as inspect_recording
     from vmnav.shared.replay import recorded_namespace
     from vmnav.shared.replay import replay as do_replay
@@ -724,15 +730,30 @@ def replay(
     info = inspect_recording(file)  # a bad file fails here, before any network work
     ns = namespace or recorded_namespace(file)
     connect = connect or ([] if zenoh_config else [DEFAULT_ENDPOINT])
-    session = _zenoh_session("peer", ["tcp/127.0.0.1:0"], connect, zenoh_config)
-    try:
-        with Progress(console=console, transient=True) as bar:
-            task = bar.add_task(f"replay {file.name}", total=info.messages)
-            n = do_replay(file, session, ns, None if fast else speed, wait,
-                          lambda i, total: bar.update(task, completed=i))
-    finally:
-        session.close()
+    with replay_watched(file, ns, ["tcp/127.0.0.1:0"]) as listen:
+        session = _zenoh_session("peer", listen, connect, zenoh_config)
+        try:
+            with Progress(console=console, transient=True) as bar:
+                task = bar.add_task(f"replay {file.name}", total=info.messages)
+                n = do_replay(file, session, ns, None if fast else speed, wait,
+                              lambda i, total: bar.update(task, completed=i))
+        finally:
+            session.close()
     console.print(f"replayed {n} messages under vmnav/{ns}/")
+
+
+@app.command(rich_help_panel="Recordings")
+def recover(
+    file: FileArg,
+    out_file: Annotated[Path | None, typer.Option("--out", help="the finished MCAP to write "
+                                                  "[default: FILE-recovered.mcap]")] = None,
+    json_out: Annotated[bool, typer.Option("--json", help="print JSON")] = False,
+) -> None:
+    """Rewrite a recording cut short (a recorder killed mid-run) into a finished, indexed MCAP
+    with everything up to its last complete record, and say how much was kept."""
+    from vmnav.cli.live import recover_command
+
+    recover_command(file, out_file, json_out, console)
 
 
 @app.command(rich_help_panel="Recordings")

@@ -54,6 +54,7 @@ from vmnav.shared.lockstep import (
     check_outputs,
     drive,
 )
+from vmnav.shared.netcheck import check_zenoh_config
 from vmnav.shared.wiring import RunContext, Schedule, build, spec
 
 COORDINATOR = "coordinator"
@@ -299,6 +300,7 @@ def run_zenoh(
     started elsewhere (containers, other machines) and join through `ctx.config.zenoh`.
     """
     zcfg = ctx.config.zenoh
+    check_zenoh_config(zcfg)  # an endpoint or config file that cannot work fails here, at once
     if zcfg.router_endpoint or zcfg.config_file:
         connect = [zcfg.router_endpoint] if zcfg.router_endpoint else []
         session = open_session(session_config("peer", [zcfg.listen_endpoint], connect,

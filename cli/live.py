@@ -1,0 +1,172 @@
+"""`--foxglove [PORT]` for the run commands and `vmnav replay`, and `vmnav recover`.
+
+The live server (`shared/live.py`) is its own process, subscribed to the run's Zenoh namespace.
+For a run whose launcher would host the Zenoh router itself, this module hosts the router instead
+(a plain Zenoh router session here, no callbacks) and points the run at it through
+`zenoh.router_endpoint`, so the services and the live server meet there; with a user's router or
+Zenoh config file, the live server joins that.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import json
+import subprocess
+import sys
+import threading
+from collections.abc import Iterator
+from pathlib import Path
+from typing import Annotated, Any
+
+import typer
+
+from vmnav.shared.errors import ConfigError, RunError
+from vmnav.shared.netcheck import DEFAULT_HOST, FOXGLOVE_PORT, check_port_free
+
+READY_TIMEOUT_S = 60.0
+_requested: dict[str, int] = {}
+
+
+def _remember(value: int | None) -> int | None:
+    if value is not None:
+        if not 1 <= value <= 65535:
+            raise typer.BadParameter(f"{value} is not a TCP port (1..65535)",
+                                     param_hint="--foxglove")
+        _requested["port"] = value
+    return value
+
+
+FoxgloveOpt = Annotated[int | None, typer.Option(
+    "--foxglove", flag_value=FOXGLOVE_PORT, metavar="[PORT]", callback=_remember,
+    help=f"watch live in Foxglove: a WebSocket server on ws://{DEFAULT_HOST}:PORT "
+         f"[PORT default: {FOXGLOVE_PORT}] (zenoh runner)")]
+
+
+def _spawn_live(namespace: str, connect: list[str], config_file: Path | None, port: int,
+                viz_args: list[str]) -> subprocess.Popen[str]:
+    cmd = [sys.executable, "-m", "vmnav.shared.live", "--namespace", namespace,
+           "--host", DEFAULT_HOST, "--port", str(port), *viz_args]
+    for ep in connect:
+        cmd += ["--connect", ep]
+    if config_file:
+        cmd += ["--zenoh-config", str(config_file)]
+    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    line: list[str] = []
+    reader = threading.Thread(target=lambda: line.append(proc.stdout.readline()), daemon=True)
+    reader.start()
+    reader.join(READY_TIMEOUT_S)
+    if not line or not line[0]:
+        proc.kill()
+        err = (proc.communicate(timeout=10)[1] or "").strip().splitlines()
+        why = err[-1].removeprefix("error: ") if err else "it did not start"
+        raise RunError(f"the live Foxglove server did not start: {why}")
+    return proc
+
+
+def _stop(proc: subprocess.Popen[str]) -> None:
+    proc.terminate()
+    try:
+        proc.wait(10)
+    except subprocess.TimeoutExpired:
+        proc.kill()
+        proc.wait()
+
+
+def viz_args(config: Any, services: tuple[str, ...]) -> list[str]:
+    """The live server's options for deriving viz/* like the recorder of this run."""
+    args = ["--tick-ns", str(config.run.tick_ns),
+            "--graph-period-ns", str(round(config.recorder.viz_graph_period_s * 1e9))]
+    if "sim" in services:
+        args += ["--world", config.mission.world]
+    if "slam" not in services:
+        args.append("--tf-from-truth")
+    return args
+
+
+@contextlib.contextmanager
+def watched(config: Any, runner: str, namespace: str, services: tuple[str, ...]
+            ) -> Iterator[Any]:
+    """The run's config, with a live server watching `namespace` while the block runs."""
+    port = _requested.get("port")
+    if port is None:
+        yield config
+        return
+    if runner != "zenoh":
+        raise ConfigError("--foxglove watches the run's Zenoh namespace: use --runner zenoh")
+    check_port_free(DEFAULT_HOST, port)
+    from vmnav.shared.zenoh_runner import free_port, open_session, session_config
+
+    zcfg = config.zenoh
+    router = None
+    if not (zcfg.router_endpoint or zcfg.config_file):
+        endpoint = f"tcp/127.0.0.1:{free_port()}"
+        router = open_session(session_config("router", [endpoint]))
+        config = config.with_overrides(zenoh={"router_endpoint": endpoint})
+    connect = [config.zenoh.router_endpoint] if config.zenoh.router_endpoint else []
+    try:
+        proc = _spawn_live(namespace, connect, zcfg.config_file, port,
+                           viz_args(config, services))
+        try:
+            yield config
+        finally:
+            _stop(proc)
+    finally:
+        if router is not None:
+            router.close()
+
+
+def launch_watched(graph: str, services: tuple[str, ...], config: Any, runner: str,
+                   recording: Path | None, on_tick: Any = None, run_id: str | None = None,
+                   spawn: bool = True) -> Any:
+    """`shared.runs.launch`, watched live in Foxglove when --foxglove was given."""
+    from vmnav.shared.runs import launch, new_run_id
+
+    run_id = run_id or new_run_id(graph)
+    with watched(config, runner, run_id, services) as cfg:
+        return launch(graph, services, cfg, runner, recording, on_tick, run_id, spawn)
+
+
+@contextlib.contextmanager
+def replay_watched(file: Path, namespace: str, listen: list[str]) -> Iterator[list[str]]:
+    """For `vmnav replay --foxglove`: the replay's listen endpoints, with a live server that
+    connects to them while the block runs."""
+    port = _requested.get("port")
+    if port is None:
+        yield listen
+        return
+    check_port_free(DEFAULT_HOST, port)
+    from vmnav.shared.analysis import recorded_config
+    from vmnav.shared.config import load_config
+    from vmnav.shared.recording import inspect, read_metadata
+    from vmnav.shared.wiring import graph
+    from vmnav.shared.zenoh_runner import free_port
+
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    has_viz = any(c.topic.startswith("viz/") for c in inspect(file).channels)
+    cfg = recorded_config(file) or load_config()
+    try:
+        services = graph(read_metadata(file).get("vmnav.run", {}).get("graph", ""))
+    except Exception:  # an unknown or missing graph name: no world, transforms from the truth
+        services = ()
+    args = ["--no-viz"] if has_viz else viz_args(cfg, services)
+    proc = _spawn_live(namespace, [endpoint], None, port, args)
+    try:
+        yield [*listen, endpoint]
+    finally:
+        _stop(proc)
+
+
+def recover_command(file: Path, out: Path | None, json_out: bool, console: Any) -> None:
+    """`vmnav recover`: rewrite a truncated recording into a finished, indexed MCAP."""
+    from vmnav.shared.recording import recover
+
+    out = out or file.with_name(file.stem + "-recovered.mcap")
+    r = recover(file, out)
+    if json_out:
+        print(json.dumps(r.to_json()))
+    end = "no messages" if r.end_ns is None else f"up to {r.end_ns / 1e9:.2f} s simulated"
+    if r.complete:
+        console.print(f"{file} was complete: all {r.messages} messages copied to {out}")
+    else:
+        console.print(f"kept {r.messages} messages ({end}) of {file} ({r.bytes_read} bytes, "
+                      f"cut off: {r.why}); wrote {out}, finished and indexed")
