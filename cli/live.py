@@ -37,9 +37,20 @@ def _remember(value: int | None) -> int | None:
 
 
 FoxgloveOpt = Annotated[int | None, typer.Option(
-    "--foxglove", flag_value=FOXGLOVE_PORT, metavar="[PORT]", callback=_remember,
+    "--foxglove", metavar="[PORT]", callback=_remember,
     help=f"watch live in Foxglove: a WebSocket server on ws://{DEFAULT_HOST}:PORT "
          f"[PORT default: {FOXGLOVE_PORT}] (zenoh runner)")]
+
+
+def expand_foxglove_flag(argv: list[str]) -> list[str]:
+    """`--foxglove` with no PORT after it gets the default port: typer's options take a value
+    or none, never an optional one."""
+    out = list(argv)
+    for i, arg in enumerate(out):
+        if arg == "--foxglove" and (i + 1 == len(out) or not out[i + 1].isdigit()):
+            out.insert(i + 1, str(FOXGLOVE_PORT))
+            break
+    return out
 
 
 def _spawn_live(namespace: str, connect: list[str], config_file: Path | None, port: int,

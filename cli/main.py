@@ -877,6 +877,9 @@ def bench_slam(
 
 
 def main() -> None:
+    from vmnav.cli.live import expand_foxglove_flag
+
+    sys.argv = expand_foxglove_flag(sys.argv)
     try:
         app()
     except VmnavError as exc:

@@ -75,7 +75,8 @@ def check_zenoh_config(zenoh_config: Any) -> None:
     try:
         cfg = zenoh.Config.from_file(str(path))
     except Exception as exc:  # zenoh raises its own ZError
-        raise ConfigError(f"Zenoh config file {path} is invalid: {exc}") from None
+        why = " ".join(str(exc).split())  # zenoh's message spans lines: keep one
+        raise ConfigError(f"Zenoh config file {path} is invalid: {why}") from None
     for key in ("connect/endpoints", "listen/endpoints"):
         try:
             endpoints = json.loads(cfg.get_json(key))
