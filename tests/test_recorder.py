@@ -3,6 +3,7 @@ that dies stops the run with a message that names it instead of hanging."""
 
 from __future__ import annotations
 
+import json
 import os
 import signal
 import time
@@ -71,6 +72,47 @@ def test_sigkilled_recorder_leaves_a_file_readable_up_to_its_last_chunk(tmp_path
     assert stamps == sorted(stamps)
 
 
+def test_recover_makes_a_killed_recording_whole_for_an_indexed_reader(tmp_path, cli):
+    from mcap.reader import make_reader
+
+    path, _message, _ticks, _ = _run_and_signal(tmp_path, "recorder", signal.SIGKILL)
+    records, _error = _stream_records(path)
+    streamed = [r for r in records if type(r).__name__ == "Message"]
+    with open(path, "rb") as f:  # an indexed reader finds no summary in the killed file
+        try:
+            killed_summary = make_reader(f).get_summary()
+        except Exception:  # mcap raises on the garbage where the footer should be
+            killed_summary = None
+    assert killed_summary is None
+    out = tmp_path / "recovered.mcap"
+    proc = cli("recover", str(path), "--out", str(out), "--json", check=True)
+    report = json.loads(proc.stdout.strip().splitlines()[-1])
+    assert report["messages"] == len(streamed) and not report["complete"]
+    assert f"kept {len(streamed)} messages" in " ".join(proc.stderr.split())
+    with open(out, "rb") as f:
+        reader = make_reader(f)
+        summary = reader.get_summary()
+        assert summary is not None and summary.chunk_indexes  # finished and indexed
+        assert summary.statistics.message_count == len(streamed)
+        indexed = [(m.channel_id, m.log_time, m.sequence, m.data)
+                   for _, _, m in reader.iter_messages(log_time_order=False)]
+    assert len(indexed) == len(streamed)
+    assert sorted((m.log_time, m.sequence, m.data) for m in streamed) == sorted(
+        (t, q, d) for _, t, q, d in indexed)
+    info = inspect(out)  # vmnav reads it as a finished recording, metadata and all
+    assert not info.truncated and info.metadata["vmnav.run"]["graph"] == "toy"
+    assert [e.payload for e in iter_envelopes(out)] == [
+        e.payload for e in iter_envelopes(path, allow_truncated=True)]
+
+
+def test_recover_of_a_non_mcap_file_is_a_one_line_error(tmp_path, cli):
+    bad = tmp_path / "bad.mcap"
+    bad.write_bytes(b"not an mcap")
+    proc = cli("recover", str(bad))
+    assert proc.returncode == 1 and proc.stderr.startswith("error:")
+    assert len(proc.stderr.strip().splitlines()) == 1 and "Traceback" not in proc.stderr
+
+
 def test_sigterm_makes_the_recorder_finish_its_file(tmp_path):
     path, message, ticks, _ = _run_and_signal(tmp_path, "recorder", signal.SIGTERM)
     assert "service recorder" in message
@@ -86,3 +128,28 @@ def test_a_dead_controller_stops_the_run_and_the_recording_is_finished(tmp_path)
     assert ticks < 400  # noticed within a few ticks, not at the 600 s limit
     info = inspect(path)
     assert not info.truncated and info.messages > 100
+
+
+# Bytes per simulated second of a drive on the pool: format 1 (JSON, the sonar as base64) wrote
+# 76 KB/s, format 2 writes 62 KB/s, most of it the sonar's speckle and background noise, which
+# compress no further (3.7 bits per pixel). The limit leaves room for new topics, not for JSON.
+DRIVE_BYTES_PER_SIM_S = 72_000
+
+
+def test_a_drive_s_recording_stays_under_its_bytes_per_simulated_second(tmp_path):
+    from mcap.reader import make_reader
+
+    from vmnav.shared.config import load_config
+
+    path = tmp_path / "drive.mcap"
+    cfg = load_config(run={"max_sim_time_s": 20.0}, mission={"world": "tests/fixtures/pool.toml",
+                                                             "route": "explore"},
+                      control={"pose_source": "sim/truth"})
+    result = launch("drive", graph("drive"), cfg, "inproc", path)
+    per_s = path.stat().st_size / (result.end_ns / 1e9)
+    assert per_s < DRIVE_BYTES_PER_SIM_S, f"{per_s:.0f} bytes per simulated second"
+    sonar = cfg.sim.sonar
+    with open(path, "rb") as f:
+        stored = [m.data for _, c, m in make_reader(f).iter_messages(topics=["/sensors/sonar"])]
+    assert len(stored) == 101
+    assert max(map(len, stored)) <= sonar.n_bins * sonar.n_beams + 64  # raw bytes, no base64
