@@ -570,6 +570,19 @@ class Timing(JsonMessage):
     wall_s: float
 
 
+class EstimateError(JsonMessage):
+    """The estimate against the truth at its stamp, for plotting (`viz/error`, shared/viz.py):
+    position error, its components, the heading error, and det(Sigma_x)^(1/3) of the estimate's
+    covariance. Derived by the recorder and the live server; no service consumes it."""
+
+    SCHEMA_NAME: ClassVar[str] = "vmnav.EstimateError"
+    error_m: float
+    error_x_m: float
+    error_y_m: float
+    error_yaw_rad: float
+    uncertainty: float
+
+
 class FoxgloveView(ProtoMessage):
     """A message in one of Foxglove's schemas, made for viewers (`shared/viz.py`): `proto` is the
     Foxglove protobuf message itself."""

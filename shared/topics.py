@@ -35,6 +35,7 @@ VIZ_ESTIMATE = "viz/estimate"
 VIZ_TF = "viz/tf"
 VIZ_KEYFRAMES = "viz/keyframes"
 VIZ_SCENE = "viz/scene"
+VIZ_ERROR = "viz/error"
 
 TIMING_SUFFIX = "timing"
 
@@ -61,6 +62,7 @@ _TYPES: dict[str, type] = {
     VIZ_TF: m.FrameTransformsView,
     VIZ_KEYFRAMES: m.PosesInFrameView,
     VIZ_SCENE: m.SceneUpdateView,
+    VIZ_ERROR: m.EstimateError,
 }
 
 

@@ -10,6 +10,7 @@ the recorder, and the live server, derive from what they receive:
 | `viz/estimate` | foxglove.PoseInFrame | `slam/pose` |
 | `viz/tf` | foxglove.FrameTransforms | `slam/pose`: map -> base_link, base_link -> sonar |
 | `viz/keyframes` | foxglove.PosesInFrame | `slam/graph` |
+| `viz/error` | vmnav.EstimateError (JSON) | `slam/pose` against the last `sim/truth` |
 | `viz/scene` | foxglove.SceneUpdate | the world's structures (once), `mission/goal`, |
 | | | `planner/path`, `planner/candidates` (with utilities), `slam/graph` (95 % ellipses) |
 
@@ -36,7 +37,7 @@ from foxglove_schemas_protobuf.SceneUpdate_pb2 import SceneUpdate
 
 from vmnav.shared import topics
 from vmnav.shared.bus import Envelope
-from vmnav.shared.messages import SONAR_FRAME, _pose_xy_yaw, _set_stamp
+from vmnav.shared.messages import SONAR_FRAME, EstimateError, _pose_xy_yaw, _set_stamp
 
 MAP, BASE = "map", "base_link"
 CHI2_2DOF_95 = 5.991  # chi-square 0.95 quantile, 2 degrees of freedom: the 95 % ellipse
@@ -90,12 +91,16 @@ class Viz:
         self._last_truth_tick = -1
         self._last_graph_ns: int | None = None
         self._ellipses: dict[int, bytes] = {}
+        self._truth: Any = None  # the last sim/truth: the estimate's stamp's, in lockstep order
 
-    def _out(self, topic: str, stamp_ns: int, proto: Any) -> Envelope:
+    def _next_seq(self, topic: str) -> int:
         seq = self._seq.get(topic, 0)
         self._seq[topic] = seq + 1
+        return seq
+
+    def _out(self, topic: str, stamp_ns: int, proto: Any) -> Envelope:
         return Envelope(topic, stamp_ns, proto.SerializeToString(deterministic=True),
-                        PUBLISHER, seq)
+                        PUBLISHER, self._next_seq(topic))
 
     def feed(self, envs: Iterable[Envelope]) -> list[Envelope]:
         out: list[Envelope] = []
@@ -123,6 +128,7 @@ class Viz:
             return []
         self._last_truth_tick = tick
         t = env.decode()
+        self._truth = t
         out = [self._out(topics.VIZ_TRUTH, env.stamp_ns,
                          self._pose(env.stamp_ns, t.x_m, t.y_m, t.yaw_rad))]
         if self.tf_from_truth:
@@ -131,9 +137,19 @@ class Viz:
 
     def _estimate(self, env: Envelope) -> list[Envelope]:
         p = env.decode()
-        return [self._out(topics.VIZ_ESTIMATE, env.stamp_ns,
-                          self._pose(env.stamp_ns, p.x_m, p.y_m, p.yaw_rad)),
-                self._tf(env.stamp_ns, p.x_m, p.y_m, p.yaw_rad)]
+        out = [self._out(topics.VIZ_ESTIMATE, env.stamp_ns,
+                         self._pose(env.stamp_ns, p.x_m, p.y_m, p.yaw_rad)),
+               self._tf(env.stamp_ns, p.x_m, p.y_m, p.yaw_rad)]
+        if self._truth is not None:
+            t = self._truth
+            ex, ey = p.x_m - t.x_m, p.y_m - t.y_m
+            det = float(np.linalg.det(np.asarray(p.covariance, dtype=float).reshape(3, 3)))
+            err = EstimateError(error_m=math.hypot(ex, ey), error_x_m=ex, error_y_m=ey,
+                                error_yaw_rad=math.remainder(p.yaw_rad - t.yaw_rad, 2 * math.pi),
+                                uncertainty=float(np.cbrt(max(det, 0.0))))
+            out.append(Envelope(topics.VIZ_ERROR, env.stamp_ns, err.encode(), PUBLISHER,
+                                self._next_seq(topics.VIZ_ERROR)))
+        return out
 
     def _tf(self, stamp_ns: int, x: float, y: float, yaw: float) -> Envelope:
         tf = FrameTransforms()
@@ -229,7 +245,7 @@ _HANDLERS = {
 
 
 def viz_for(config: Any, services: Sequence[str]) -> Viz:
-    """The Viz of a run: the world's structures when the run simulates a world."""
+    """The Viz of a run that simulates a world."""
     from vmnav.shared.world import load_world
 
     world = load_world(config.mission.world) if "sim" in services else None

@@ -60,7 +60,7 @@ def test_inspect_json_reports_topics_counts_rates_and_metadata(tmp_path):
     info = json.loads(run_cli("inspect", str(path), "--json", check=True).stdout)
     truth = next(c for c in info["channels"] if c["topic"] == "sim/truth")
     assert truth["count"] == 151 and truth["rate_hz"] == pytest.approx(50.0)
-    assert truth["schema"] == "vmnav.Truth" and truth["schema_encoding"] == "jsonschema"
+    assert truth["schema"] == "vmnav.Truth" and truth["schema_encoding"] == "protobuf"
     assert info["duration_s"] == pytest.approx(3.0)
     assert info["metadata"]["vmnav.run"]["seed"] == "0"
     table = run_cli("inspect", str(path), check=True).stdout

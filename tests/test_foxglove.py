@@ -190,3 +190,23 @@ def test_an_invalid_zenoh_config_file_fails_at_once(tmp_path, text, expected):
     proc = run_cli("demo", "--record", str(tmp_path / "d.mcap"), "--max-sim-time", "2",
                    "--zenoh-config", str(cfg), timeout=60)
     assert expected in _one_line_error(proc)
+
+
+def test_the_layout_shows_only_topics_and_fields_vmnav_records():
+    from pathlib import Path
+
+    from vmnav.shared import topics
+
+    layout = json.loads((Path(__file__).parents[1] / "deploy" / "foxglove-layout.json")
+                        .read_text())
+    panels = layout["configById"]
+    shown = set(panels["3D!vmnav-map"]["topics"])
+    shown.add(panels["Image!vmnav-sonar"]["imageMode"]["imageTopic"])
+    recorded = {topics.channel(t) for t in topics.all_topics()}
+    assert shown <= recorded, shown - recorded
+    for path in panels["Plot!vmnav-uncertainty"]["paths"]:
+        channel, field = path["value"].split(".", 1)
+        assert channel in recorded
+        assert field in topics.message_type(topics.topic_of_channel(channel)).model_fields
+    assert set(layout["layout"]["second"].values()) >= {"Plot!vmnav-uncertainty",
+                                                        "Image!vmnav-sonar"}

@@ -151,10 +151,15 @@ def test_format_1_json_sensor_payloads_convert_to_the_new_encoding():
 
 
 def test_viz_topics_are_foxglove_schemas():
-    for topic, msg in viz_samples().items():
-        assert msg.schema().name.startswith("foxglove."), topic
-    assert set(viz_samples()) == {topics.VIZ_TRUTH, topics.VIZ_ESTIMATE, topics.VIZ_TF,
-                                  topics.VIZ_KEYFRAMES, topics.VIZ_SCENE}
+    samples = viz_samples()
+    for topic, msg in samples.items():
+        assert msg.schema().name.startswith("foxglove.") or topic == topics.VIZ_ERROR, topic
+    assert set(samples) == {topics.VIZ_TRUTH, topics.VIZ_ESTIMATE, topics.VIZ_TF,
+                            topics.VIZ_KEYFRAMES, topics.VIZ_SCENE, topics.VIZ_ERROR}
+    err = samples[topics.VIZ_ERROR]  # the estimate (1, 2, 0.1) against the truth (1, -2, 0.3)
+    assert (err.error_m, err.error_x_m, err.error_y_m) == pytest.approx((4.0, 0.0, 4.0))
+    assert err.error_yaw_rad == pytest.approx(-0.2)
+    assert err.uncertainty == pytest.approx((0.1 * 0.1 * 0.01) ** (1 / 3))
 
 
 def test_virtual_map_keeps_covariances_and_log_det():

@@ -14,5 +14,6 @@ def make(name: str, ctx: RunContext) -> Recorder:
         raise ConfigError("the recorder needs a recording path (--record FILE)")
     cfg = ctx.config.recorder
     writer = RecordingWriter(ctx.recording, ctx.metadata, cfg.chunk_size_bytes, cfg.compression)
-    viz: Viz | None = viz_for(ctx.config, ctx.services) if cfg.viz else None
+    simulated = "sim" in ctx.services  # a vehicle in a world (not the toy graph's bus demo)
+    viz: Viz | None = viz_for(ctx.config, ctx.services) if cfg.viz and simulated else None
     return Recorder(name, writer, viz)
