@@ -54,23 +54,26 @@ def expand_foxglove_flag(argv: list[str]) -> list[str]:
 
 
 def _spawn_live(namespace: str, connect: list[str], config_file: Path | None, port: int,
-                viz_args: list[str]) -> subprocess.Popen[str]:
+                viz_args: list[str], log: Path) -> subprocess.Popen[str]:
     cmd = [sys.executable, "-m", "vmnav.shared.live", "--namespace", namespace,
            "--host", DEFAULT_HOST, "--port", str(port), *viz_args]
     for ep in connect:
         cmd += ["--connect", ep]
     if config_file:
         cmd += ["--zenoh-config", str(config_file)]
-    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    log.parent.mkdir(parents=True, exist_ok=True)
+    with open(log, "w") as err_file:  # the child keeps its own descriptor
+        proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=err_file, text=True)
     line: list[str] = []
     reader = threading.Thread(target=lambda: line.append(proc.stdout.readline()), daemon=True)
     reader.start()
     reader.join(READY_TIMEOUT_S)
     if not line or not line[0]:
         proc.kill()
-        err = (proc.communicate(timeout=10)[1] or "").strip().splitlines()
+        proc.wait()
+        err = log.read_text().strip().splitlines()
         why = err[-1].removeprefix("error: ") if err else "it did not start"
-        raise RunError(f"the live Foxglove server did not start: {why}")
+        raise RunError(f"the live Foxglove server did not start: {why} (log: {log})")
     return proc
 
 
@@ -94,9 +97,15 @@ def viz_args(config: Any, services: tuple[str, ...]) -> list[str]:
     return args
 
 
+def _log_path(recording: Path | None, namespace: str) -> Path:
+    """The live server's log, beside the run's service logs."""
+    base = recording.parent if recording else Path("recordings")
+    return base / ".logs" / namespace / "foxglove.log"
+
+
 @contextlib.contextmanager
-def watched(config: Any, runner: str, namespace: str, services: tuple[str, ...]
-            ) -> Iterator[Any]:
+def watched(config: Any, runner: str, namespace: str, services: tuple[str, ...],
+            recording: Path | None = None) -> Iterator[Any]:
     """The run's config, with a live server watching `namespace` while the block runs."""
     port = _requested.get("port")
     if port is None:
@@ -116,7 +125,7 @@ def watched(config: Any, runner: str, namespace: str, services: tuple[str, ...]
     connect = [config.zenoh.router_endpoint] if config.zenoh.router_endpoint else []
     try:
         proc = _spawn_live(namespace, connect, zcfg.config_file, port,
-                           viz_args(config, services))
+                           viz_args(config, services), _log_path(recording, namespace))
         try:
             yield config
         finally:
@@ -133,7 +142,7 @@ def launch_watched(graph: str, services: tuple[str, ...], config: Any, runner: s
     from vmnav.shared.runs import launch, new_run_id
 
     run_id = run_id or new_run_id(graph)
-    with watched(config, runner, run_id, services) as cfg:
+    with watched(config, runner, run_id, services, recording) as cfg:
         return launch(graph, services, cfg, runner, recording, on_tick, run_id, spawn)
 
 
@@ -160,7 +169,7 @@ def replay_watched(file: Path, namespace: str, listen: list[str]) -> Iterator[li
     except Exception:  # an unknown or missing graph name: no world, transforms from the truth
         services = ()
     args = ["--no-viz"] if has_viz else viz_args(cfg, services)
-    proc = _spawn_live(namespace, [endpoint], None, port, args)
+    proc = _spawn_live(namespace, [endpoint], None, port, args, _log_path(file, namespace))
     try:
         yield [*listen, endpoint]
     finally:

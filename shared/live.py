@@ -38,6 +38,9 @@ class _Subscriptions:
     def on_subscribe(self, client: Any, channel: Any) -> None:
         self.topics.append(channel.topic)
 
+    def on_unsubscribe(self, client: Any, channel: Any) -> None:
+        pass
+
 
 class LiveServer:
     """Envelopes in, Foxglove channels out: one channel per topic, created on first use.

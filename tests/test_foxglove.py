@@ -210,3 +210,20 @@ def test_the_layout_shows_only_topics_and_fields_vmnav_records():
         assert field in topics.message_type(topics.topic_of_channel(channel)).model_fields
     assert set(layout["layout"]["second"].values()) >= {"Plot!vmnav-uncertainty",
                                                         "Image!vmnav-sonar"}
+
+
+def test_a_replay_can_be_watched_live(watched_run):
+    """`vmnav replay --foxglove`: the recording's own viz/* and sensors reach a client."""
+    path, _, _ = watched_run
+    port = _free_port()
+    replay = subprocess.Popen([*VMNAV, "replay", str(path), "--speed", "4", "--foxglove",
+                               str(port), "--connect", "tcp/127.0.0.1:9", "--wait", "20"],
+                              stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    result: dict = {}
+    client = threading.Thread(target=lambda: result.update(asyncio.run(_watch(port, replay))))
+    client.start()
+    _, err = replay.communicate(timeout=300)
+    client.join(30)
+    assert replay.returncode == 0, err
+    assert set(WANTED) <= set(result["decoded"])
+    assert result["advertised"]["/viz/scene"]["schemaName"] == "foxglove.SceneUpdate"
