@@ -57,6 +57,10 @@ class RecorderConfig(_Section):
     )
     compression: str = Field("zstd", pattern="^(zstd|lz4|none)$")
     viz: bool = Field(True, description="also record the Foxglove-native viz/* topics")
+    sonar_every: int = Field(
+        1, ge=0, description="record every n-th sonar image (0: none). Below 1, the recording "
+        "no longer feeds an offline SLAM re-run such as `vmnav bench slam`"
+    )
     viz_graph_period_s: float = Field(
         10.0, ge=0, description="simulated seconds between viz/keyframes and 95 % ellipses"
     )

@@ -153,3 +153,23 @@ def test_a_drive_s_recording_stays_under_its_bytes_per_simulated_second(tmp_path
         stored = [m.data for _, c, m in make_reader(f).iter_messages(topics=["/sensors/sonar"])]
     assert len(stored) == 101
     assert max(map(len, stored)) <= sonar.n_bins * sonar.n_beams + 64  # raw bytes, no base64
+
+
+@pytest.mark.parametrize(("every", "kept"), [(1, 7), (3, 3), (0, 0)])
+def test_the_recorder_keeps_every_nth_sonar_image_when_asked(tmp_path, every, kept):
+    from vmnav.services.recorder.core import Recorder
+    from vmnav.shared.bus import Envelope
+    from vmnav.shared.recording import RecordingWriter
+
+    from .test_messages import sample_messages
+
+    sonar, truth = (sample_messages()[t].encode() for t in ("sensors/sonar", "sim/truth"))
+    recorder = Recorder("recorder", RecordingWriter(tmp_path / "r.mcap"), sonar_every=every)
+    for i in range(7):
+        recorder.step(i * 200_000_000, [Envelope("sensors/sonar", i * 200_000_000, sonar, "sim", i),
+                                        Envelope("sim/truth", i * 200_000_000, truth, "sim", i)])
+    recorder.close()
+    envs = list(iter_envelopes(tmp_path / "r.mcap"))
+    images = [e.seq for e in envs if e.topic == "sensors/sonar"]
+    assert images == list(range(0, 7, every or 7))[:kept]
+    assert sum(e.topic == "sim/truth" for e in envs) == 7  # nothing else is thinned

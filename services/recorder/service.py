@@ -16,4 +16,4 @@ def make(name: str, ctx: RunContext) -> Recorder:
     writer = RecordingWriter(ctx.recording, ctx.metadata, cfg.chunk_size_bytes, cfg.compression)
     simulated = "sim" in ctx.services  # a vehicle in a world (not the toy graph's bus demo)
     viz: Viz | None = viz_for(ctx.config, ctx.services) if cfg.viz and simulated else None
-    return Recorder(name, writer, viz)
+    return Recorder(name, writer, viz, cfg.sonar_every)
