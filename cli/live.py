@@ -166,7 +166,7 @@ def replay_watched(file: Path, namespace: str, listen: list[str]) -> Iterator[li
     cfg = recorded_config(file) or load_config()
     try:
         services = graph(read_metadata(file).get("vmnav.run", {}).get("graph", ""))
-    except Exception:  # an unknown or missing graph name: no world, transforms from the truth
+    except ConfigError:  # an unknown or missing graph name: no world, transforms from the truth
         services = ()
     args = ["--no-viz"] if has_viz else viz_args(cfg, services)
     proc = _spawn_live(namespace, [endpoint], None, port, args, _log_path(file, namespace))
