@@ -227,3 +227,23 @@ def test_a_replay_can_be_watched_live(watched_run):
     assert replay.returncode == 0, err
     assert set(WANTED) <= set(result["decoded"])
     assert result["advertised"]["/viz/scene"]["schemaName"] == "foxglove.SceneUpdate"
+
+
+@pytest.mark.parametrize("endpoint", [
+    "tcp/127.0.0.1:7447", "tcp/[::1]:7447", "tls/router.example.com:7447", "udp/10.0.0.1:0",
+    "tcp/localhost:7447#iface=lo", "unixsock-stream//tmp/zenoh.sock"])
+def test_valid_zenoh_endpoints_pass(endpoint):
+    from vmnav.shared.netcheck import check_endpoint
+
+    check_endpoint(endpoint)
+
+
+@pytest.mark.parametrize(("endpoint", "why"), [
+    ("127.0.0.1:7447", "PROTOCOL/ADDRESS"), ("tcp/127.0.0.1", "HOST:PORT"),
+    ("tcp/[::g]:7447", "IPv6"), ("tcp/host_name:7447", "host name"), ("tcp/1.2.3.4:-1", "port")])
+def test_invalid_zenoh_endpoints_say_why(endpoint, why):
+    from vmnav.shared.errors import ConfigError
+    from vmnav.shared.netcheck import check_endpoint
+
+    with pytest.raises(ConfigError, match=why):
+        check_endpoint(endpoint)

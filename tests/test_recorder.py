@@ -173,3 +173,60 @@ def test_the_recorder_keeps_every_nth_sonar_image_when_asked(tmp_path, every, ke
     images = [e.seq for e in envs if e.topic == "sensors/sonar"]
     assert images == list(range(0, 7, every or 7))[:kept]
     assert sum(e.topic == "sim/truth" for e in envs) == 7  # nothing else is thinned
+
+
+def _raw_mcap(path, metadata, channels):
+    """An MCAP written without vmnav's writer: `channels` is [(topic, schema name, schema
+    encoding, message encoding, payloads)]."""
+    from mcap.writer import Writer
+
+    with open(path, "wb") as f:
+        w = Writer(f)
+        w.start()
+        for name, data in metadata.items():
+            w.add_metadata(name, data)
+        for topic, schema, sch_enc, msg_enc, payloads in channels:
+            sid = w.register_schema(schema, sch_enc, b"{}")
+            cid = w.register_channel("/" + topic, msg_enc, sid, {"publisher": "sim"})
+            for i, p in enumerate(payloads):
+                w.add_message(cid, i * 20_000_000, p, i * 20_000_000, i)
+        w.finish()
+
+
+def test_a_format_1_recording_reads_as_the_same_bus_payloads(tmp_path):
+    """Format 1 stored truth and the sonar as JSON (the image base64): they read back as the
+    protobuf payloads the bus carries now, and digest like a format 2 file of the same run."""
+    import base64
+
+    from vmnav.shared.bus import Envelope
+    from vmnav.shared.recording import RecordingWriter, payload_digest
+
+    from .test_messages import sample_messages
+
+    truth, sonar = sample_messages()["sim/truth"], sample_messages()["sensors/sonar"]
+    old_truth = json.dumps({"x_m": 1.0, "y_m": -2.0, "yaw_rad": 0.3, "u_mps": 1.2, "v_mps": 0.1,
+                            "r_radps": 0.01, "collided": False}).encode()
+    old_sonar = json.dumps({"range_min_m": 0.5, "range_max_m": 30.0, "n_bins": 3, "n_beams": 2,
+                            "bearings_rad": [-1.1, 1.1],
+                            "image": base64.b64encode(sonar.image).decode()}).encode()
+    old = tmp_path / "format1.mcap"
+    _raw_mcap(old, {"vmnav.run": {"seed": "0"}}, [
+        ("sim/truth", "vmnav.Truth", "jsonschema", "json", [old_truth] * 3),
+        ("sensors/sonar", "vmnav.SonarImage", "jsonschema", "json", [old_sonar] * 2)])
+    got = {(e.topic, e.seq): e.payload for e in iter_envelopes(old)}
+    assert got[("sim/truth", 2)] == truth.encode() and got[("sensors/sonar", 1)] == sonar.encode()
+    new = tmp_path / "format2.mcap"
+    writer = RecordingWriter(new)
+    for (topic, seq), payload in sorted(got.items()):
+        writer.write(Envelope(topic, seq * 20_000_000, payload, "sim", seq))
+    writer.close()
+    assert payload_digest(old) == payload_digest(new)
+
+
+def test_a_recording_of_a_newer_format_is_refused_with_its_version(tmp_path):
+    path = tmp_path / "future.mcap"
+    _raw_mcap(path, {"vmnav.format": {"version": "9"}}, [])
+    with pytest.raises(RecordingError, match="recording format 9 is newer"):
+        inspect(path)
+    with pytest.raises(RecordingError, match="format 9"):
+        list(iter_envelopes(path))
