@@ -39,7 +39,7 @@ def _remember(value: int | None) -> int | None:
 FoxgloveOpt = Annotated[int | None, typer.Option(
     "--foxglove", metavar="[PORT]", callback=_remember,
     help=f"watch live in Foxglove: a WebSocket server on ws://{DEFAULT_HOST}:PORT "
-         f"[PORT default: {FOXGLOVE_PORT}] (zenoh runner)")]
+         f"(zenoh runner) \\[default: off; PORT {FOXGLOVE_PORT} when given alone]")]
 
 
 def expand_foxglove_flag(argv: list[str]) -> list[str]:

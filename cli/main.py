@@ -941,15 +941,22 @@ def replay(
 @app.command(rich_help_panel="Recordings")
 def recover(
     file: FileArg,
-    out_file: Annotated[Path | None, typer.Option("--out", help="the finished MCAP to write "
-                                                  "[default: FILE-recovered.mcap]")] = None,
+    out_file: Annotated[Path | None, typer.Option("--out", help="the finished MCAP to write"
+                                                  + _dflt("FILE-recovered.mcap"))] = None,
     json_out: Annotated[bool, typer.Option("--json", help="print JSON")] = False,
+    force: ForceOpt = False,
 ) -> None:
     """Rewrite a recording cut short (a recorder killed mid-run) into a finished, indexed MCAP
     with everything up to its last complete record, and say how much was kept."""
     from vmnav.cli.live import recover_command
+    from vmnav.cli.paths import Output
 
-    recover_command(file, out_file, json_out, console)
+    out = out_file or file.with_name(file.stem + "-recovered.mcap")
+    if out.resolve() == file.resolve():
+        raise typer.BadParameter("the recovered file must not replace its input",
+                                 param_hint="--out")
+    _claim([Output(out, out_file is not None, "--out")], force)
+    recover_command(file, out, json_out, console)
 
 
 @app.command(rich_help_panel="Recordings")
