@@ -39,6 +39,7 @@ from functools import cache
 from pathlib import Path
 from typing import Annotated, Any, Literal
 
+import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
 
 from vmnav.shared.errors import VmnavError
@@ -97,7 +98,61 @@ class Piles(_Model):
         ]
 
 
-Structure = Annotated[Polygon | Circle | Piles, Field(discriminator="kind")]
+class Bents(_Model):
+    """A trestle: along the polyline `path` (its axis), a bent every `bent_spacing_m` of arc
+    length from the first point; a bent is a row of `piles_per_bent` piles across the axis,
+    `pile_spacing_m` apart and centred on it."""
+
+    kind: Literal["bents"]
+    name: str = ""
+    path: tuple[XY, ...] = Field(min_length=2)
+    bent_spacing_m: float = Field(gt=0)
+    piles_per_bent: int = Field(ge=1)
+    pile_spacing_m: float = Field(gt=0)
+    radius_m: float = Field(gt=0)
+
+    def centers(self) -> list[XY]:
+        pts = np.asarray(self.path, dtype=float)
+        seg = np.diff(pts, axis=0)
+        seg_len = np.hypot(seg[:, 0], seg[:, 1])
+        cum = np.concatenate([[0.0], np.cumsum(seg_len)])
+        offsets = (np.arange(self.piles_per_bent) - (self.piles_per_bent - 1) / 2) \
+            * self.pile_spacing_m
+        out: list[XY] = []
+        for s in np.arange(0.0, cum[-1] + 1e-6, self.bent_spacing_m):
+            i = min(int(np.searchsorted(cum, s, side="right")) - 1, len(seg_len) - 1)
+            if seg_len[i] == 0:
+                continue
+            u = seg[i] / seg_len[i]
+            x, y = pts[i] + u * (s - cum[i])
+            out += [(float(x - o * u[1]), float(y + o * u[0])) for o in offsets]
+        return out
+
+
+Structure = Annotated[Polygon | Circle | Piles | Bents, Field(discriminator="kind")]
+
+
+class Tradeoff(_Model):
+    """What `shared/tradeoff.py` computes for each goal (lists of three, goal 1 first), with the
+    sonar range and clearance it used; tests/test_worlds.py recomputes them."""
+
+    sonar_range_m: float = Field(gt=0)
+    clearance_m: float = Field(ge=0)
+    shortest_m: tuple[float, float, float]
+    open_water_share: tuple[float, float, float]
+    following_m: tuple[float, float, float]
+    ratio: tuple[float, float, float]
+
+    @model_validator(mode="after")
+    def _consistent(self) -> Tradeoff:
+        for i in range(3):
+            if not 0.0 <= self.open_water_share[i] <= 1.0:
+                raise ValueError(f"open_water_share[{i}] must lie in [0, 1]")
+            if self.shortest_m[i] <= 0 or self.following_m[i] < self.shortest_m[i]:
+                raise ValueError(f"following_m[{i}] must be at least shortest_m[{i}] > 0")
+            if abs(self.ratio[i] - self.following_m[i] / self.shortest_m[i]) > 0.01:
+                raise ValueError(f"ratio[{i}] must be following_m[{i}] / shortest_m[{i}]")
+        return self
 
 
 class World(_Model):
@@ -109,6 +164,7 @@ class World(_Model):
     goal_tolerance_m: float = Field(3.0, gt=0)
     explore: tuple[XY, ...] = Field(min_length=2)
     structures: tuple[Structure, ...] = Field(min_length=1)
+    tradeoff: Tradeoff | None = None
 
     @model_validator(mode="after")
     def _inside_bounds(self) -> World:
@@ -173,34 +229,44 @@ def load_world(name_or_path: str) -> World:
         return World.model_validate(data)
     except ValidationError as exc:
         err = exc.errors()[0]
-        loc = [p for p in err["loc"] if p not in ("polygon", "circle", "piles")]
+        loc = [p for p in err["loc"] if p not in ("polygon", "circle", "piles", "bents")]
         field = ".".join(str(p) if isinstance(p, str) else f"[{p}]" for p in loc)
         field = field.replace(".[", "[")
         msg = err["msg"].removeprefix("Value error, ")
         if not loc:  # a whole-world check: its message starts with the field it is about
             named = re.match(r"[a-z_]+", msg)
             loc = [named.group(0)] if named else []
+        elif err["type"] == "extra_forbidden" and len(loc) >= 2 and loc[-1] in World.model_fields:
+            table = "[[structures]]" if loc[0] == "structures" else f"[{loc[0]}]"
+            msg = (f"{loc[-1]} belongs at the top level, above the first table: below a {table} "
+                   "header, TOML reads it as part of that table")
         line = _line_of(text, loc)
         where = f"{path} line {line}" if line else str(path)
         raise WorldError(f"{where}: {field + ': ' if field else ''}{msg}") from None
 
 
 def _line_of(text: str, loc: list[object]) -> int | None:
-    """The line a validation error points at: the k-th `[[structures]]` header for
-    structures[k], else the line that sets the top-level key."""
-    lines = text.splitlines()
+    """The line a validation error points at: within the k-th `[[structures]]` table for
+    structures[k] (or a `[name]` table for name.key), the line that sets the key, else the table's
+    header; else the line that sets the top-level key."""
+    lines = [ln.split("#", 1)[0].strip() for ln in text.splitlines()]
+    headers = [i for i, ln in enumerate(lines) if re.fullmatch(r"\[\[?[A-Za-z_]+\]\]?", ln)]
+    span = None
     if len(loc) >= 2 and loc[0] == "structures" and isinstance(loc[1], int):
-        headers = [i for i, ln in enumerate(lines) if ln.strip() == "[[structures]]"]
-        if loc[1] < len(headers):
-            start = headers[loc[1]]
-            end = headers[loc[1] + 1] if loc[1] + 1 < len(headers) else len(lines)
-            if len(loc) >= 3:
-                for i in range(start, end):
-                    if re.match(rf"\s*{re.escape(str(loc[2]))}\s*=", lines[i]):
-                        return i + 1
-            return start + 1
+        mine = [i for i in headers if lines[i] == "[[structures]]"]
+        if loc[1] < len(mine):
+            span, key = mine[loc[1]], loc[2] if len(loc) >= 3 else None
+    elif len(loc) >= 2 and f"[{loc[0]}]" in lines:
+        span, key = lines.index(f"[{loc[0]}]"), loc[1]
+    if span is not None:
+        end = next((i for i in headers if i > span), len(lines))
+        for i in range(span + 1, end):
+            if key is not None and re.match(rf"{re.escape(str(key))}\s*=", lines[i]):
+                return i + 1
+        return span + 1
     if loc:
-        for i, ln in enumerate(lines):
-            if re.match(rf"\s*{re.escape(str(loc[0]))}\s*=", ln):
+        top = headers[0] if headers else len(lines)
+        for i in range(top):
+            if re.match(rf"{re.escape(str(loc[0]))}\s*=", lines[i]):
                 return i + 1
     return None

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import math
 from pathlib import Path
 
 import numpy as np
@@ -10,46 +11,151 @@ import pytest
 from shapely.geometry import LineString, Point
 from shapely.ops import unary_union
 
+from vmnav.shared.config import load_config
+from vmnav.shared.tradeoff import TradeoffError, tradeoffs
 from vmnav.shared.world import WorldError, builtin_worlds, load_world
 
 from .conftest import run_cli
 
 POOL = Path(__file__).parent / "fixtures" / "pool.toml"
+HARBOUR = Path(__file__).parent / "fixtures" / "harbour.toml"
+
+
+BUILTIN = ["bridge-tunnel", "fish-farm", "marina"]
+MIN_OPEN_WATER_SHARE = 0.4  # of the shortest path, farther than sonar range from every structure
+MAX_FOLLOWING_RATIO = 1.6   # the structure-following route's length over the shortest one's
 
 
 def test_the_three_paper_environments_are_built_in():
-    assert builtin_worlds() == ["bridge-tunnel", "fish-farm", "marina"]
-    sizes = {n: load_world(n).size_m for n in builtin_worlds()}
-    assert sizes == {"marina": (300, 200), "fish-farm": (250, 150), "bridge-tunnel": (600, 150)}
-    pens = [s for s in load_world("fish-farm").structures if s.kind == "circle"]
-    assert len(pens) == 6 and all(p.radius_m == 12.5 for p in pens)  # about 25 m across
+    assert builtin_worlds() == BUILTIN
+    for name in BUILTIN:
+        width, height = load_world(name).size_m
+        assert 300 <= max(width, height) <= 600, name  # large-scale: a few hundred metres
+    farm = load_world("fish-farm").structures
+    pens = [s for s in farm if s.name.startswith("pen-")]
+    assert len(pens) == 6 and all(p.kind == "circle" and p.radius_m == 12.5 for p in pens)
+    # what a real farm has around its pens: a feed barge (not round) and a grid of mooring buoys
+    assert any(s.name == "feed-barge" and s.kind == "polygon" for s in farm)
+    assert sum(s.name.startswith("grid-buoy") for s in farm) >= 12
+    trestles = [s for s in load_world("bridge-tunnel").structures if s.name.startswith("trestle")]
+    assert len(trestles) >= 2
+    for t in trestles:  # bents of several piles across the axis, every 10-20 m
+        assert t.piles_per_bent >= 3 and 10.0 <= t.bent_spacing_m <= 20.0
+    assert sum(s.name.startswith("island") for s in load_world("bridge-tunnel").structures) == 2
 
 
-@pytest.mark.parametrize("name", ["marina", "fish-farm", "bridge-tunnel"])
-def test_every_goal_route_crosses_water_beyond_sonar_range(name):
-    world = load_world(name)
-    structures = unary_union(world.shapes())
-    start = (world.start.x_m, world.start.y_m)
-    for goal in world.goals:
-        line = LineString([start, goal])
-        farthest = max(structures.distance(line.interpolate(f, normalized=True))
-                       for f in np.linspace(0, 1, 101))
-        assert farthest > 30.0, f"goal {goal} of {name} never leaves sonar range"
-        assert structures.distance(Point(goal)) > world.goal_tolerance_m
+@pytest.fixture(scope="module")
+def figures():
+    """shared/tradeoff.py's figures for every built-in world, with the run's config."""
+    cfg = load_config()
+    sonar, clearance = cfg.sim.sonar.range_max_m, cfg.planner.clearance_m
+    return {n: tradeoffs(load_world(n), sonar, clearance) for n in BUILTIN}
 
 
-@pytest.mark.parametrize("name", ["marina", "fish-farm", "bridge-tunnel"])
-def test_the_exploration_route_is_safe_and_sees_every_structure(name):
+@pytest.mark.parametrize("name", BUILTIN)
+def test_the_world_file_states_its_tradeoff_figures(name, figures):
+    stated = load_world(name).tradeoff
+    assert stated is not None
+    cfg = load_config()
+    assert stated.sonar_range_m == cfg.sim.sonar.range_max_m
+    assert stated.clearance_m == cfg.planner.clearance_m
+    for k, got in enumerate(figures[name]):
+        assert got.shortest_m == pytest.approx(stated.shortest_m[k], abs=1.0), (name, k + 1)
+        assert got.following_m == pytest.approx(stated.following_m[k], abs=1.0), (name, k + 1)
+        assert got.open_water_share == pytest.approx(stated.open_water_share[k], abs=0.01)
+        assert got.ratio == pytest.approx(stated.ratio[k], abs=0.01), (name, k + 1)
+
+
+@pytest.mark.parametrize("name", BUILTIN)
+def test_every_goal_is_a_tradeoff(name, figures):
+    for k, got in enumerate(figures[name], 1):
+        assert got.open_water_share >= MIN_OPEN_WATER_SHARE, (name, k)
+        assert 1.1 <= got.ratio <= MAX_FOLLOWING_RATIO, (name, k)
+
+
+def _poses(route: LineString, step_m: float = 5.0) -> np.ndarray:
+    """(N, 4): arc length, x, y, heading of the route every step_m."""
+    s = np.arange(0.0, route.length, step_m)
+    xy = np.array([route.interpolate(v).coords[0] for v in s])
+    ahead = np.array([route.interpolate(min(v + 1.0, route.length)).coords[0] for v in s])
+    heading = np.arctan2(ahead[:, 1] - xy[:, 1], ahead[:, 0] - xy[:, 0])
+    return np.column_stack([s, xy, heading])
+
+
+def revisited_share(route: LineString, within_m: float = 15.0, heading_deg: float = 45.0,
+                    apart_m: float = 200.0) -> float:
+    """The share of the route that passes, before or after, within within_m of itself in a
+    heading within heading_deg, at least apart_m of route away: where the forward-looking sonar
+    sees the same place from the same side again, so that a loop can close."""
+    p = _poses(route)
+    near = np.hypot(p[:, None, 1] - p[None, :, 1], p[:, None, 2] - p[None, :, 2]) <= within_m
+    turn = np.abs(np.angle(np.exp(1j * (p[:, None, 3] - p[None, :, 3]))))
+    far = np.abs(p[:, None, 0] - p[None, :, 0]) >= apart_m
+    return float((near & far & (turn <= np.radians(heading_deg))).any(axis=1).mean())
+
+
+ROUTE_M = {"bridge-tunnel": (1500, 2400), "fish-farm": (1500, 2400), "marina": (1500, 2400)}
+
+
+@pytest.mark.parametrize("name", sorted(ROUTE_M))
+def test_the_exploration_route_is_safe_sees_everything_and_revisits(name):
     world = load_world(name)
     route = LineString(world.explore)
+    lo, hi = ROUTE_M[name]
+    assert lo <= route.length <= hi  # at 1 m/s, at most 40 minutes simulated
     union = unary_union(world.shapes())
-    assert union.distance(route) > 5.0  # room for tracking error around a 2.6 m vehicle
-    for shape in world.shapes():
-        assert shape.distance(route) < 25.0, "every structure comes within sonar range"
-    # the route passes some stretch twice, so that SLAM can close loops on its way
-    legs = [LineString(world.explore[i:i + 2]) for i in range(len(world.explore) - 1)]
-    revisits = sum(1 for i, a in enumerate(legs) for b in legs[i + 2:] if a.distance(b) < 15.0)
-    assert revisits >= 2
+    assert union.distance(route) >= 6.0  # room for pure pursuit's tracking error
+    for s in world.structures:  # each structure comes well within sonar range
+        one = world.model_copy(update={"structures": (s,)})
+        assert min(shape.distance(route) for shape in one.shapes()) < 25.0, s.name
+    clearance = load_config().planner.clearance_m
+    for xy in [(world.start.x_m, world.start.y_m), *world.goals]:
+        assert union.distance(Point(xy)) > clearance + world.goal_tolerance_m
+    # the same places seen again in the same heading all along the route, not only at its end
+    assert revisited_share(route) >= 0.8
+
+
+def test_revisits_count_only_in_a_similar_heading():
+    out_and_back = LineString([(0, 0), (400, 0), (400, 10), (0, 10)])
+    assert revisited_share(out_and_back) == 0.0  # passes 10 m apart, but heading the other way
+    twice = LineString([(0, 0), (400, 0), (400, 60), (0, 60), (0, 5), (400, 5)])
+    assert 0.6 < revisited_share(twice) < 0.8
+
+
+BAY = """name = "bay"
+bounds_m = [0, 0, 300, 300]
+start = {{ x_m = {x}, y_m = {y}, yaw_deg = 0 }}
+goals = [[200, 10], [100, 10], [10, 100]]
+explore = [[10, 200], [10, 100]]
+
+[[structures]]
+name = "shore"
+kind = "polygon"
+points = [[0, 0], [300, 0], [300, 3], [3, 3], [3, 300], [0, 300]]
+"""
+
+
+def test_tradeoff_of_a_goal_across_an_open_bay(tmp_path):
+    """A right-angled shore: the shortest path crosses the bay, the following route keeps within
+    30 m of the shore and cuts the corner inside that band."""
+    path = tmp_path / "bay.toml"
+    path.write_text(BAY.format(x=10, y=200))
+    got = tradeoffs(load_world(str(path)), 30.0, 3.0)
+    assert got[0].shortest_m == pytest.approx(math.dist((10, 200), (200, 10)), rel=0.02)
+    # open water where farther than 30 m from both shores: from x = 33 to x = 177 of 10..200
+    assert got[0].open_water_share == pytest.approx((177 - 33) / 190, abs=0.03)
+    # the band's inner corner is (33, 33): 10,200 -> 33,33 -> 200,10 is the shortest in it
+    corner = math.dist((10, 200), (33, 33)) + math.dist((33, 33), (200, 10))
+    assert got[0].following_m == pytest.approx(corner, rel=0.03)  # grid paths: up to ~3 % longer
+    assert got[2].open_water_share == 0.0 and got[2].ratio == pytest.approx(1.0, abs=0.01)
+    assert [len(g.shortest_path) > 2 for g in got] == [True] * 3
+
+
+def test_tradeoff_refuses_a_start_out_of_sonar_range(tmp_path):
+    path = tmp_path / "bay.toml"
+    path.write_text(BAY.format(x=100, y=100))
+    with pytest.raises(TradeoffError, match=r"start \(100.0, 100.0\) lies out of sonar range"):
+        tradeoffs(load_world(str(path)), 30.0, 3.0)
 
 
 def _bad_world(tmp_path, text: str) -> Path:
@@ -84,7 +190,7 @@ def test_broken_toml_and_unknown_worlds(tmp_path):
 def test_worlds_command_lists_start_goals_and_size():
     rows = json.loads(run_cli("worlds", "--json", check=True).stdout)
     marina = next(r for r in rows if r["name"] == "marina")
-    assert marina["size_m"] == [300, 200] and len(marina["goals"]) == 3
+    assert marina["size_m"] == list(load_world("marina").size_m) and len(marina["goals"]) == 3
     assert "bridge-tunnel" in run_cli("worlds", check=True).stdout
 
 
