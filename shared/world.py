@@ -228,7 +228,10 @@ def load_world(name_or_path: str) -> World:
     try:
         return World.model_validate(data)
     except ValidationError as exc:
-        err = exc.errors()[0]
+        errors = exc.errors()
+        # a top-level key written below a table explains the table's other errors: say that first
+        err = next((e for e in errors if e["type"] == "extra_forbidden" and len(e["loc"]) >= 2
+                    and e["loc"][-1] in World.model_fields), errors[0])
         loc = [p for p in err["loc"] if p not in ("polygon", "circle", "piles", "bents")]
         field = ".".join(str(p) if isinstance(p, str) else f"[{p}]" for p in loc)
         field = field.replace(".[", "[")

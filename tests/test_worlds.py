@@ -18,7 +18,8 @@ from vmnav.shared.world import WorldError, builtin_worlds, load_world
 from .conftest import run_cli
 
 POOL = Path(__file__).parent / "fixtures" / "pool.toml"
-HARBOUR = Path(__file__).parent / "fixtures" / "harbour.toml"
+LOCK = Path(__file__).parent / "fixtures" / "lock-and-dam.toml"  # a world nobody tuned on
+README = Path(__file__).parents[1] / "README.md"
 
 
 BUILTIN = ["bridge-tunnel", "fish-farm", "marina"]
@@ -94,7 +95,8 @@ def revisited_share(route: LineString, within_m: float = 15.0, heading_deg: floa
     return float((near & far & (turn <= np.radians(heading_deg))).any(axis=1).mean())
 
 
-ROUTE_M = {"bridge-tunnel": (1500, 2400), "fish-farm": (1500, 2400), "marina": (1500, 2400)}
+ROUTE_M = {"bridge-tunnel": (1500, 2400), "fish-farm": (1500, 2400), "marina": (1500, 2400),
+           str(LOCK): (800, 1200)}
 
 
 @pytest.mark.parametrize("name", sorted(ROUTE_M))
@@ -171,6 +173,36 @@ def test_a_malformed_structure_names_its_field_and_line(tmp_path):
     line = next(i for i, ln in enumerate(path.read_text().splitlines(), 1) if "-1.0" in ln)
     assert f"line {line}" in str(err.value)
     assert "structures[2].radius_m" in str(err.value)
+
+
+def test_a_top_level_key_below_a_table_is_said_to_belong_at_the_top_level(tmp_path):
+    text = POOL.read_text()
+    path = tmp_path / "late.toml"
+    path.write_text(text.replace("goal_tolerance_m = 2.0\n", "") + "goal_tolerance_m = 2.0\n")
+    with pytest.raises(WorldError) as err:
+        load_world(str(path))
+    last = len(path.read_text().splitlines())
+    assert f"line {last}: structures[2].goal_tolerance_m: goal_tolerance_m belongs at the top " \
+        "level" in str(err.value)
+    path.write_text(text.replace("[[structures]]", "[tradeoff]\nexplore = [[1, 1], [2, 2]]\n\n"
+                                 "[[structures]]", 1))
+    with pytest.raises(WorldError, match=r"line 11: tradeoff.explore: explore belongs at the top"):
+        load_world(str(path))
+
+
+def test_the_readme_example_loads_and_states_its_own_figures(tmp_path):
+    text = README.read_text()
+    section = text[text.index("### The world file format"):]
+    example = section[section.index("```toml\n") + 8:section.index("```\n", 10)]
+    path = tmp_path / "my-harbour.toml"
+    path.write_text(example)
+    world = load_world(str(path))
+    assert {s.kind for s in world.structures} == {"polygon", "circle", "piles", "bents"}
+    stated = world.tradeoff
+    got = tradeoffs(world, stated.sonar_range_m, stated.clearance_m)
+    assert [round(g.shortest_m, 1) for g in got] == pytest.approx(stated.shortest_m, abs=0.2)
+    assert [round(g.following_m, 1) for g in got] == pytest.approx(stated.following_m, abs=0.2)
+    assert [g.open_water_share for g in got] == pytest.approx(stated.open_water_share, abs=0.01)
 
 
 def test_a_goal_outside_the_bounds_is_named(tmp_path):
