@@ -209,7 +209,12 @@ class SlamConfig(_Section):
     keyframe_distance_m: float = Field(3.0, gt=0, description="Bruce: every 3-4 m ...")
     keyframe_angle_deg: float = Field(30.0, gt=0, description="... or 30 deg")
     prior_sigmas: Sigmas3 = Field((0.1, 0.1, 0.01), description="start pose: m, m, rad")
-    odometry_sigmas: Sigmas3 = Field((0.2, 0.2, 0.02), description="Bruce: m, m, rad")
+    odometry_sigmas: Sigmas3 = Field((0.2, 0.2, 0.005), description="m, m, rad per keyframe. "
+                                     "Bruce: (0.2, 0.2, 0.02); on vmnav's sensors dead "
+                                     "reckoning errs 0.046 m and 0.0025 rad per keyframe "
+                                     "(RMS, three explorations), so 0.02 rad claims 8x the "
+                                     "heading error and lets sequential ICP (0.008-0.010 rad) "
+                                     "override the IMU's heading")
     icp_sigmas: Sigmas3 = Field(
         (0.3, 0.3, 0.02), description="m, m, rad. Bruce publishes (0.1, 0.1, 0.01); on vmnav's "
         "simulated sonar, sequential ICP errs by 0.15-0.35 m (median) per keyframe, and a "
