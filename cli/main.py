@@ -265,19 +265,10 @@ def drive(
 def _explore(env: str, seed: int, out_file: Path, runner: str, max_sim_time: float,
              config: Path | None) -> dict:  # type: ignore[type-arg]
     """Run the exploration of ENV and report its SLAM against the recorded truth."""
-    from vmnav.shared.analysis import slam_report
-    from vmnav.shared.config import load_config
-    from vmnav.shared.wiring import graph
+    from vmnav.shared.missions import run_exploration
 
-    cfg = load_config(config, run={"seed": seed, "max_sim_time_s": max_sim_time},
-                      mission={"world": env, "route": "explore"},
-                      control={"pose_source": "slam/pose"})
-    result = _run_with_progress("explore", graph("explore"), cfg, runner, out_file)
-    report = slam_report(out_file)
-    summary = {"env": Path(env).stem, "seed": seed, "runner": runner,
-               "state": result.status.state if result.status else "none",
-               "sim_time_s": result.end_ns / 1e9, **report.to_json(),
-               "recording": str(out_file)}
+    summary, report = run_exploration(env, seed, out_file, runner, max_sim_time, config,
+                                      _run_with_progress)
     console.print(
         f"[bold]{summary['state']}[/] after {summary['sim_time_s']:.0f} s simulated, "
         f"{report.distance_m:.0f} m; {report.keyframes} keyframes, {report.icp_factors} ICP "
@@ -372,10 +363,8 @@ def mission(
     a prior exploration; record it, draw it (PNG beside the recording) and report it.
 
     Exits 0 when the goal is reached, 1 when the mission failed or ran out of time."""
-    from vmnav.shared.analysis import load_run, mission_report, mission_trace
-    from vmnav.shared.config import load_config
+    from vmnav.shared.missions import run_mission
     from vmnav.shared.prior import load_prior
-    from vmnav.shared.wiring import graph
 
     _check_goal_in_world(env, goal)
     name = Path(env).stem
@@ -390,34 +379,18 @@ def mission(
     if loaded.world is not None and Path(loaded.world).stem != name:
         raise typer.BadParameter(f"{prior} explored {Path(loaded.world).stem}, not {name}",
                                  param_hint="--prior")
-    cfg = load_config(config, run={"seed": seed, "max_sim_time_s": max_sim_time},
-                      mission={"world": env, "route": "planner", "goal": goal,
-                               "prior": str(prior)},
-                      planner={"strategy": planner}, control={"pose_source": "slam/pose"},
-                      zenoh={"config_file": zenoh_config} if zenoh_config else {})
     record = record or Path("recordings") / f"mission-{name}-{goal}-{planner}-{seed}.mcap"
-    wall0 = time.perf_counter()
-    result = _run_with_progress("mission", graph("mission"), cfg, runner, record, run_id, spawn)
-    wall = time.perf_counter() - wall0
-    if not spawn:
+    title = f"{name}, goal {goal}, {planner} planner, seed {seed}"
+    outcome = run_mission(env, goal, planner, seed, prior, runner, record, max_sim_time, config,
+                          zenoh_config, run_id, spawn, _run_with_progress,
+                          lambda rec, trace: _draw_mission(rec, env, trace, title))
+    result, wall, summary, report = outcome.result, outcome.wall_s, outcome.summary, outcome.report
+    if summary is None or report is None:
         console.print(f"run {run_id or 'mission'} finished "
                       f"({result.status.state if result.status else 'no status'}); the recorder "
                       f"wrote {record}")
         return
-    run = load_run(record)
-    trace = mission_trace(record, run=run)
-    report = mission_report(record, run=run, trace=trace)
-    status = result.status
-    state = status.state if status else "none"
-    png = _draw_mission(record, env, trace, f"{name}, goal {goal}, {planner} planner, seed {seed}")
-    reason = status.reason if status else ""
-    if state not in ("reached", "failed"):
-        reason = {"time-limit": f"the time limit ({max_sim_time:g} s simulated) ran out",
-                  "interrupted": "interrupted"}.get(result.stop_reason, result.stop_reason)
-    summary = {"env": name, "goal": goal, "planner": planner, "seed": seed, "runner": runner,
-               "reached": state == "reached", "state": state, "reason": reason,
-               "sim_time_s": result.end_ns / 1e9, "wall_s": round(wall, 2), **report.to_json(),
-               "prior": str(prior), "recording": str(record), "png": str(png)}
+    state, png = summary["state"], summary["png"]
     console.print(
         f"[bold]{state}[/] {summary['reason']} after {summary['sim_time_s']:.0f} s simulated "
         f"({wall:.0f} s wall), {report.distance_m:.0f} m, {report.replans} replans "
