@@ -1,0 +1,125 @@
+"""The numbers of an experiment's report, from its tables alone: the planners' ratios with a
+paired bootstrap confidence interval, Table I (utility evaluation time), and the mean curves of
+uncertainty and position error against distance travelled (the paper's Figs. 5-7)."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from vmnav.shared.rng import rng_for
+
+PAIR_KEYS = ("prior_seed", "seed")  # what two planners' trials share when they are paired
+METRICS = ("uncertainty_mean", "rmse_m")
+
+
+@dataclass(frozen=True)
+class ReportParams:
+    """How the report summarises (not a paper value: the paper reports means and plots only)."""
+
+    bootstrap_resamples: int = 2000
+    confidence: float = 0.95
+    bootstrap_seed: int = 0
+    distance_step_m: float = 1.0  # the common distance axis the mean curves are drawn on
+    min_share: float = 0.5  # a curve ends where fewer than this share of its trials remain
+
+
+def paired_ratio(num: np.ndarray, den: np.ndarray, params: ReportParams,
+                 purpose: str) -> tuple[float, float, float]:
+    """mean(num) / mean(den) over paired trials, and its bootstrap confidence interval: the
+    pairs are resampled together, so the seed-to-seed variation both planners share cancels."""
+    n = len(num)
+    ratio = float(np.mean(num) / np.mean(den))
+    if n < 2:
+        return ratio, float("nan"), float("nan")
+    rng = rng_for(params.bootstrap_seed, "experiment", f"bootstrap/{purpose}")
+    idx = rng.integers(0, n, size=(params.bootstrap_resamples, n))
+    boot = num[idx].mean(axis=1) / den[idx].mean(axis=1)
+    tail = (1.0 - params.confidence) / 2 * 100
+    lo, hi = np.percentile(boot, [tail, 100 - tail])
+    return ratio, float(lo), float(hi)
+
+
+def summary_table(trials, baselines: tuple[str, ...] = ("sd", "em"),  # type: ignore[no-untyped-def]
+                  reference: str = "vm", params: ReportParams | None = None):
+    """Per env and goal, `reference` / each baseline present: the ratio of mean uncertainty
+    and of RMSE over the trials both reached, with a paired bootstrap interval."""
+    import pandas as pd
+
+    params = params or ReportParams()
+    rows = []
+    for (env, goal), g in trials.groupby(["env", "goal"], sort=True):
+        ref = g[g.planner == reference].set_index(list(PAIR_KEYS))
+        for base in baselines:
+            other = g[g.planner == base].set_index(list(PAIR_KEYS))
+            if ref.empty or other.empty:
+                continue
+            both = ref.join(other, how="inner", lsuffix="_a", rsuffix="_b")
+            both = both[both.reached_a & both.reached_b]
+            row = {"env": env, "goal": int(goal), "pair": f"{reference}/{base}",
+                   "pairs": len(both), f"reached_{reference}": int(ref.reached.sum()),
+                   f"trials_{reference}": len(ref), "reached_base": int(other.reached.sum()),
+                   "trials_base": len(other)}
+            for m in METRICS:
+                if len(both):
+                    r, lo, hi = paired_ratio(both[f"{m}_a"].to_numpy(float),
+                                             both[f"{m}_b"].to_numpy(float), params,
+                                             f"{env}/{goal}/{base}/{m}")
+                else:
+                    r = lo = hi = float("nan")
+                row.update({f"{m}_ratio": r, f"{m}_lo": lo, f"{m}_hi": hi})
+            rows.append(row)
+    return pd.DataFrame(rows)
+
+
+def table_one(trials):  # type: ignore[no-untyped-def]
+    """Table I: utility evaluation time per replan (ms), mean and sigma over every replan of
+    every trial, per env, goal and planner."""
+    import pandas as pd
+
+    rows = []
+    for (env, goal, planner), g in trials.groupby(["env", "goal", "planner"], sort=True):
+        times = np.concatenate([np.asarray(t, dtype=float) for t in g.utility_ms] or [[]])
+        rows.append({"env": env, "goal": int(goal), "planner": planner, "trials": len(g),
+                     "replans": len(times),
+                     "utility_ms_mean": float(times.mean()) if len(times) else float("nan"),
+                     "utility_ms_sigma": float(times.std(ddof=1)) if len(times) > 1
+                     else float("nan")})
+    return pd.DataFrame(rows)
+
+
+def mean_curve(series, metric: str, params: ReportParams | None = None  # type: ignore[no-untyped-def]
+               ) -> tuple[np.ndarray, np.ndarray, np.ndarray, int]:
+    """(distance, mean, sigma, trials) of `metric` over the trials in `series`, each trial
+    interpolated on a common distance axis and averaged where enough of them got that far."""
+    params = params or ReportParams()
+    per_trial = [(g.distance_m.to_numpy(float), g[metric].to_numpy(float))
+                 for _, g in series.groupby("key", sort=True) if len(g) > 1]
+    if not per_trial:
+        return np.zeros(0), np.zeros(0), np.zeros(0), 0
+    end = max(d[-1] for d, _ in per_trial)
+    axis = np.arange(0.0, end + params.distance_step_m, params.distance_step_m)
+    stack = np.full((len(per_trial), len(axis)), np.nan)
+    for i, (d, v) in enumerate(per_trial):
+        d, first = np.unique(d, return_index=True)  # standing still: one sample per distance
+        inside = axis <= d[-1]
+        stack[i, inside] = np.interp(axis[inside], d, v[first])
+    enough = np.sum(~np.isnan(stack), axis=0) >= max(1, params.min_share * len(per_trial))
+    stack = stack[:, enough]
+    with np.errstate(invalid="ignore"):
+        return (axis[enough], np.nanmean(stack, axis=0), np.nanstd(stack, axis=0),
+                len(per_trial))
+
+
+def markdown(df, floats: str = "{:.3f}") -> str:  # type: ignore[no-untyped-def]
+    """A DataFrame as a GitHub Markdown table (no extra dependency)."""
+    cols = list(df.columns)
+
+    def cell(v: object) -> str:
+        return floats.format(v) if isinstance(v, float) else str(v)
+
+    lines = ["| " + " | ".join(cols) + " |", "|" + "---|" * len(cols)]
+    lines += ["| " + " | ".join(cell(v) for v in row) + " |"
+              for row in df.itertuples(index=False)]
+    return "\n".join(lines) + "\n"
