@@ -158,8 +158,12 @@ def atomic_write(path: Path, data: bytes) -> None:
     """Write `path` whole or not at all: a temporary dot-file beside it, then a rename."""
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
-    tmp.write_bytes(data)
-    os.replace(tmp, path)
+    try:
+        tmp.write_bytes(data)
+        os.replace(tmp, path)
+    except BaseException:  # Ctrl-C mid-write included: no half file, no litter
+        tmp.unlink(missing_ok=True)
+        raise
 
 
 def open_out_dir(out: Path, settings: Settings) -> None:

@@ -55,7 +55,7 @@ def summary_table(trials, baselines: tuple[str, ...] = ("sd", "em"),  # type: ig
             other = g[g.planner == base].set_index(list(PAIR_KEYS))
             if ref.empty or other.empty:
                 continue
-            both = ref.join(other, how="inner", lsuffix="_a", rsuffix="_b")
+            both = ref.add_suffix("_a").join(other.add_suffix("_b"), how="inner")
             both = both[both.reached_a & both.reached_b]
             row = {"env": env, "goal": int(goal), "pair": f"{reference}/{base}",
                    "pairs": len(both), f"reached_{reference}": int(ref.reached.sum()),
