@@ -7,6 +7,10 @@
 #                                     # a mission (sim, slam, mapper, planner, control) on the
 #                                     # prior ./recordings/explore-marina-0.mcap (make it first
 #                                     # with `vmnav explore marina`), launched by `vmnav mission`
+#   docker compose --profile dask up --scale dask-worker=4
+#                                     # a Dask cluster for `vmnav experiment run OUT_DIR
+#                                     # --scheduler tcp://127.0.0.1:8786` on the host (the
+#                                     # workers get worlds and priors as bytes: no volume)
 #
 # The launcher only coordinates (--attach); every service joins the router through
 # deploy/zenoh-peer.json5. The recorder writes ./recordings/<run id>.mcap on the host.
@@ -102,3 +106,24 @@ services:
     profiles: [mission]
     command: ["vmnav", "service", "planner", "--namespace", "${VMNAV_RUN_ID:-compose}",
               "--zenoh-config", "/etc/vmnav/zenoh.json5"]
+
+  # a Dask cluster (docker compose --profile dask up): one single-threaded worker per container;
+  # the client, `vmnav experiment run --scheduler tcp://127.0.0.1:8786`, runs on the host
+  dask-scheduler:
+    image: vmnav:0.1.0
+    build: .
+    profiles: [dask]
+    command: ["dask", "scheduler", "--host", "0.0.0.0", "--port", "8786", "--no-dashboard"]
+    ports:
+      - "127.0.0.1:8786:8786"
+
+  dask-worker:
+    image: vmnav:0.1.0
+    profiles: [dask]
+    depends_on: [dask-scheduler]
+    environment:
+      OMP_NUM_THREADS: "1"
+    command: ["dask", "worker", "tcp://dask-scheduler:8786", "--nthreads", "1", "--nworkers", "1",
+              "--no-dashboard"]
+    deploy:
+      replicas: 2

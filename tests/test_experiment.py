@@ -308,3 +308,20 @@ def test_ctrl_c_leaves_out_dir_consistent_and_the_next_run_finishes(tmp_path):
     summary = last_json(proc)
     assert summary["skipped"] == len(done) and summary["run"] == 6 - len(done)
     assert read_trials(out).key.is_unique and len(read_trials(out)) == 6
+
+
+def test_compose_has_a_dask_profile_of_single_threaded_workers():
+    import shutil
+
+    repo = Path(__file__).resolve().parents[1]
+    binary = shutil.which("docker-compose") or str(Path(sys.executable).parent / "docker-compose")
+    proc = subprocess.run([binary, "-f", str(repo / "compose.yaml"), "--profile", "dask", "config",
+                           "--format", "json"], capture_output=True, text=True, timeout=60)
+    assert proc.returncode == 0, proc.stderr
+    services = json.loads(proc.stdout)["services"]
+    scheduler, worker = services["dask-scheduler"], services["dask-worker"]
+    assert scheduler["command"][:2] == ["dask", "scheduler"]
+    assert any(p["published"] == "8786" for p in scheduler["ports"])
+    assert worker["command"][:3] == ["dask", "worker", "tcp://dask-scheduler:8786"]
+    assert worker["command"][worker["command"].index("--nthreads") + 1] == "1"
+    assert worker["environment"]["OMP_NUM_THREADS"] == "1"
