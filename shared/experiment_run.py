@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import logging
 import os
+import signal
 from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
@@ -58,9 +59,16 @@ def connect(scheduler: str | None, workers: int | None, timeout_s: float = 10.0)
         return client, None
     n = workers or os.cpu_count() or 1
     os.environ.update(WORKER_ENV)  # the worker processes inherit it
-    cluster = LocalCluster(n_workers=n, threads_per_worker=1, processes=True,
-                           dashboard_address=None, silence_logs=logging.ERROR,
-                           env=WORKER_ENV)
+    # Ctrl-C reaches the whole process group: the workers ignore it (an ignored SIGINT stays
+    # ignored in a new Python process) and this process stops them in order
+    handler = signal.signal(signal.SIGINT, signal.SIG_IGN)
+    try:
+        cluster = LocalCluster(n_workers=n, threads_per_worker=1, processes=True,
+                               dashboard_address=None, silence_logs=logging.ERROR,
+                               env=WORKER_ENV,
+                               scheduler_kwargs={"dashboard_address": "127.0.0.1:0"})
+    finally:
+        signal.signal(signal.SIGINT, handler)
     return Client(cluster), cluster
 
 
