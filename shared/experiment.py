@@ -399,7 +399,8 @@ def _base_row(trial: Trial) -> dict[str, Any]:
                            "reason": ""}
     row.update({k: float("nan") for k in ROW_NUMBERS})
     row.update({"replans": -1, "revisits": -1, "loops_accepted": -1, "utility_ms": [],
-                "wall_s": float("nan"), "worker_host": platform.node(), "vmnav": __version__,
+                "wall_s": float("nan"), "worker_host": platform.node(),
+                "omp_num_threads": os.environ.get("OMP_NUM_THREADS", ""), "vmnav": __version__,
                 "git": git_revision()})
     return row
 
@@ -443,7 +444,9 @@ def run_trial(trial: Trial, world: WorldRef, prior: PriorData | bytes, settings:
         summary, trace = outcome.summary, outcome.trace
         assert summary is not None and trace is not None
         row = _base_row(trial)
-        row.update({k: summary[k] for k in ("state", "reached", "reason", *ROW_NUMBERS)})
+        row.update({k: summary[k] for k in ("state", "reached", "reason", "sim_time_s")})
+        # the report's figures unrounded (the summary rounds them to 4 decimals for printing)
+        row.update({k: getattr(outcome.report, k) for k in ROW_NUMBERS if k != "sim_time_s"})
         row.update({"utility_ms": _utility_times_ms(rec), "wall_s": round(outcome.wall_s, 3)})
         series = {"distance_m": trace.distance_m.tolist(),
                   "uncertainty": trace.uncertainty.tolist(), "error_m": trace.error_m.tolist(),

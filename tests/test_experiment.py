@@ -66,12 +66,13 @@ def test_experiment_writes_one_row_per_trial_and_grows_reusing_its_prior(experim
     assert trials.reached.all() and (trials.state == "reached").all()
     assert (trials.replans == trials.utility_ms.map(len)).all()
     assert set(trials.git) == {trials.git[0]} and trials.vmnav[0]
+    assert (trials.omp_num_threads == "1").all()  # single-threaded workers
     series = read_series(out)
     for key, g in series.groupby("key"):
         row = trials[trials.key == key].iloc[0]
         assert len(g) > 100 and np.all(np.diff(g.distance_m) >= 0)
-        assert g.uncertainty.mean() == pytest.approx(row.uncertainty_mean, abs=1e-4)
-        assert np.sqrt(np.mean(g.error_m**2)) == pytest.approx(row.rmse_m, abs=1e-4)
+        assert g.uncertainty.mean() == pytest.approx(row.uncertainty_mean, rel=1e-12)
+        assert np.sqrt(np.mean(g.error_m**2)) == pytest.approx(row.rmse_m, rel=1e-12)
     # two seeds of one planner are two different missions
     vm = trials[trials.planner == "vm"].sort_values("seed")
     assert vm.uncertainty_mean.iloc[0] != vm.uncertainty_mean.iloc[1]
@@ -105,7 +106,10 @@ def test_experiment_numbers_equal_those_of_explore_and_mission(experiment, tmp_p
         mission = last_json(proc)
         row = trials.loc[f"pool-g2-{planner}-p0-s{seed}"]
         for key in ("state", "reached", "reason", *ROW_NUMBERS):
-            if key not in WALL_CLOCK:
+            if isinstance(mission[key], float):  # printed with 4 decimals; rows keep them all
+                if key not in WALL_CLOCK:
+                    assert row[key] == pytest.approx(mission[key], abs=5e-5, rel=0), key
+            else:
                 assert row[key] == mission[key], key
 
 
@@ -289,7 +293,7 @@ def test_a_worker_killed_mid_trial_on_a_real_cluster_loses_no_trial(tmp_path):
 def test_ctrl_c_leaves_out_dir_consistent_and_the_next_run_finishes(tmp_path):
     out = tmp_path / "out"
     cmd = [sys.executable, "-m", "vmnav.cli", "experiment", "run", str(out), *GRID,
-           "--trials", "3", "--workers", "2"]
+           "--trials", "3", "--workers", "2", "--record"]
     run = _start(cmd, tmp_path / "run.log")
     try:
         deadline = time.monotonic() + 600
@@ -304,10 +308,17 @@ def test_ctrl_c_leaves_out_dir_consistent_and_the_next_run_finishes(tmp_path):
     assert 1 <= len(done) < 6
     assert set(read_series(out).key) >= set(done.key)
     proc = run_cli("experiment", "run", str(out), *GRID, "--trials", "3", "--workers", "2",
-                   timeout=900, check=True)
+                   "--record", timeout=900, check=True)
     summary = last_json(proc)
     assert summary["skipped"] == len(done) and summary["run"] == 6 - len(done)
-    assert read_trials(out).key.is_unique and len(read_trials(out)) == 6
+    trials = read_trials(out)
+    assert trials.key.is_unique and len(trials) == 6
+    # --record kept every trial's MCAP: a whole recording of that very mission
+    from vmnav.shared.analysis import mission_report
+
+    for _, row in trials.iterrows():
+        report = mission_report(out / "recordings" / f"{row.key}.mcap")
+        assert report.uncertainty_mean == row.uncertainty_mean
 
 
 def test_compose_has_a_dask_profile_of_single_threaded_workers():
