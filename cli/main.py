@@ -316,8 +316,6 @@ def explore(
 def _check_planner(value: str) -> str:
     from vmnav.services.planner.strategies import STRATEGIES
 
-    if value == "em":
-        raise typer.BadParameter("em (full belief propagation) is not written yet; use vm or sd")
     if value not in STRATEGIES:
         raise typer.BadParameter(f"choose one of {', '.join(STRATEGIES)}")
     return value

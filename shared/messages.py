@@ -461,6 +461,7 @@ class PlannedPath(JsonMessage):
     final: bool = False
     reason: str = ""
     trigger: str = ""  # why this replan: "start", "waypoint" (reached) or "blocked" (new obstacle)
+    failure: str = ""  # kind "none": the failure's code, e.g. "no_path" (planner/failures.py)
 
 
 class MissionStatus(JsonMessage):

@@ -13,13 +13,20 @@ from scipy.sparse.csgraph import dijkstra
 from vmnav.services.planner import actions as act
 from vmnav.services.planner.astar import Graph
 from vmnav.services.planner.core import Planner, occupied_points
+from vmnav.services.planner.failures import (
+    GoalOccupied,
+    GoalOutsideMap,
+    NoPathFound,
+    StartOccupied,
+    TooManyReplans,
+)
 from vmnav.services.planner.roadmap import ClearanceMap, Roadmap, build_prm, polyline_samples
-from vmnav.services.planner.strategies import choose, make_strategy
-from vmnav.services.planner.utility import CostMap, utility
+from vmnav.services.planner.strategies import Beliefs, choose, make_strategy
+from vmnav.services.planner.utility import CostMap, samples_of, utility
 from vmnav.shared import topics
 from vmnav.shared.bus import Envelope
 from vmnav.shared.config import PlannerConfig
-from vmnav.shared.errors import ConfigError
+from vmnav.shared.errors import ConfigError, VmnavError
 from vmnav.shared.messages import Goal, OccupancyGrid, PoseEstimate, VirtualMap
 
 
@@ -187,6 +194,54 @@ def test_utility_equals_the_sum_by_hand():
     assert t.uncertainty == pytest.approx(expected, rel=1e-9) and t.cells == 12
 
 
+def test_all_candidates_in_one_pass_cross_the_cells_of_each_alone():
+    rng = np.random.default_rng(4)
+    logdet = rng.uniform(-3, 4, size=(40, 60))
+    cm = CostMap(vmap_of(logdet))
+    paths = [np.cumsum(rng.uniform(-8, 12, size=(rng.integers(2, 12), 2)), axis=0) + 20
+             for _ in range(6)]
+    paths += [np.array([[5.0, 5.0]]), np.array([[5.0, 5.0], [5.0, 5.0], [9.0, 9.0]])]
+    pts, pid = samples_of(paths, 0.5)
+    for k, p in enumerate(paths):
+        alone = polyline_samples(p, 0.5)
+        # the same points: every sample of the polyline, and its vertices
+        got = pts[pid == k]
+        assert np.abs(got[:, None] - alone[None]).sum(-1).min(0).max() < 1e-9
+        assert np.abs(alone[:, None] - got[None]).sum(-1).min(0).max() < 1e-9
+        ij = np.floor(alone / 2.0).astype(int)
+        ij = ij[(ij[:, 0] >= 0) & (ij[:, 0] < 60) & (ij[:, 1] >= 0) & (ij[:, 1] < 40)]
+        cells = np.unique(ij[:, 1] * 60 + ij[:, 0])
+        t = cm.terms_of(paths, 0.5)[k]
+        assert t.cells == len(cells)
+        assert t.uncertainty == pytest.approx(logdet.reshape(-1)[cells].sum(), rel=1e-12)
+
+
+def test_vm_rel_counts_each_cell_above_the_best_one():
+    rng = np.random.default_rng(5)
+    logdet = rng.uniform(-3, 4, size=(30, 30))
+    cm = CostMap(vmap_of(logdet))
+    paths = [np.array([[3.0, 3.0], [50.0, 8.0]]), np.array([[3.0, 3.0], [20, 50], [50, 8]])]
+    b = Beliefs(costmap=cm)
+    vm = make_strategy("vm", 3.0, 0.5).score(paths, b)
+    rel = make_strategy("vm-rel", 3.0, 0.5).score(paths, b)
+    assert make_strategy("vm-rel", 3.0, 0.5).name == "vm-rel"
+    for a, r in zip(vm, rel, strict=True):
+        # exactly the paper's utility plus L_min for each crossed cell
+        assert r.terms.cells == a.terms.cells and r.terms.length_m == a.terms.length_m
+        assert r.utility == pytest.approx(a.utility + a.terms.cells * logdet.min(), rel=1e-12)
+        assert r.terms.uncertainty >= 0.0
+
+
+def test_vm_rel_takes_the_shortest_path_on_a_uniformly_well_localised_map():
+    cm = CostMap(vmap_of(np.full((40, 60), -8.0)))  # sigma about 0.14 m everywhere
+    short = np.array([[10.0, 10.0], [100.0, 10.0]])
+    longer = np.array([[10.0, 10.0], [10.0, 70.0], [100.0, 70.0], [100.0, 10.0]])
+    b = Beliefs(costmap=cm)
+    # the paper's sum pays +8 per crossed cell, 4 per metre along the grid: more than alpha
+    assert choose(make_strategy("vm", 3.0, 0.5).score([short, longer], b)) == 1
+    assert choose(make_strategy("vm-rel", 3.0, 0.5).score([short, longer], b)) == 0
+
+
 def test_strategies_choose_by_their_utility():
     logdet = np.full((30, 30), 4.0)
     logdet[:, 20:] = -4.0  # well-localised water in the east
@@ -195,13 +250,14 @@ def test_strategies_choose_by_their_utility():
     detour = np.array([[10.0, 2.0], [45.0, 2.0], [45.0, 58.0], [10.0, 58.0]])
     vm = make_strategy("vm", 3.0, 0.5)
     sd = make_strategy("sd", 3.0, 0.5)
-    assert choose(sd.score([short, detour], cm)) == 0
+    b = Beliefs(costmap=cm)
+    assert choose(sd.score([short, detour], b)) == 0
     # 56 m through 28 cells of log det 4 vs 126 m with ~46 cells at -4: VM takes the detour
     # only when alpha is small enough
-    assert choose(make_strategy("vm", 0.5, 0.5).score([short, detour], cm)) == 1
-    assert choose(vm.score([short, detour], cm)) == 0
-    with pytest.raises(ConfigError, match="not written yet"):
-        make_strategy("em", 3.0, 0.5)
+    assert choose(make_strategy("vm", 0.5, 0.5).score([short, detour], b)) == 1
+    assert choose(vm.score([short, detour], b)) == 0
+    with pytest.raises(ConfigError, match="unknown planner strategy"):
+        make_strategy("nope", 3.0, 0.5)
 
 
 def planner_inbox(goal_xy, pose_xy, occupancy, vmap=None, tol=2.0):
@@ -220,24 +276,40 @@ def small_planner(strategy="vm"):
     return Planner("planner", cfg, make_strategy(strategy, 3.0, 0.5), (0, 0, 100, 60), 0)
 
 
-@pytest.mark.parametrize(("goal", "pose", "why"), [
-    ((50.0, 20.0), (20.0, 20.0), "inside an obstacle"),
-    ((150.0, 20.0), (20.0, 20.0), "outside the map"),
-    ((80.0, 20.0), (50.0, 20.0), "vehicle's estimated position"),
+@pytest.mark.parametrize(("goal", "pose", "failure"), [
+    ((50.0, 20.0), (20.0, 20.0), GoalOccupied),
+    ((150.0, 20.0), (20.0, 20.0), GoalOutsideMap),
+    ((80.0, 20.0), (50.0, 20.0), StartOccupied),
 ])
-def test_planner_fails_with_a_reason(goal, pose, why):
+def test_planner_fails_with_a_typed_failure(goal, pose, failure):
     p = small_planner("sd")
     out = p.step(100_000_000, planner_inbox(goal, pose, grid_with([WALL])))
     paths = [e.decode() for e in out if e.topic == topics.PATH]
-    assert len(paths) == 1 and paths[0].kind == "none" and why in paths[0].reason
+    assert len(paths) == 1 and paths[0].kind == "none" and paths[0].failure == failure.code
+    assert paths[0].reason  # and says why in words
     assert p.step(200_000_000, []) == []  # and it stays quiet
 
 
 def test_planner_fails_when_no_path_exists():
     closed = grid_with([WALL, (45.0, 45.0, 55.0, 60.0)])
-    out = small_planner("sd").step(0, planner_inbox((80.0, 20.0), (20.0, 20.0), closed))
+    p = small_planner("sd")
+    inbox = planner_inbox((80.0, 20.0), (20.0, 20.0), closed)
+    (path,) = [e.decode() for e in p.step(0, inbox) if e.topic == topics.PATH]
+    assert path.kind == "none" and path.failure == NoPathFound.code
+    assert isinstance(NoPathFound("x"), VmnavError)  # the CLI prints it as one line
+
+
+def test_planner_fails_after_too_many_replans():
+    p = Planner("planner", PlannerConfig(roadmap_milestones=300, strategy="sd", max_replans=1),
+                make_strategy("sd", 3.0, 0.5), (0, 0, 100, 60), 0)
+    inbox = planner_inbox((80.0, 20.0), (20.0, 20.0), grid_with([WALL]))
+    first = [e.decode() for e in p.step(0, inbox) if e.topic == topics.PATH]
+    assert first[0].kind == "sd"
+    near = first[0].waypoint  # at the waypoint: the second replan is one too many
+    out = p.step(1, [Envelope.wrap(topics.SLAM_POSE, 1, PoseEstimate(
+        x_m=near[0], y_m=near[1], yaw_rad=0.0, covariance=tuple(np.eye(3).reshape(-1))))])
     (path,) = [e.decode() for e in out if e.topic == topics.PATH]
-    assert path.kind == "none" and path.reason.startswith("no path from (20.0, 20.0)")
+    assert path.failure == TooManyReplans.code
 
 
 def test_planner_publishes_candidates_path_and_timing():

@@ -20,9 +20,11 @@ max-pooling.
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
 from dataclasses import dataclass
 
 import numpy as np
+from scipy.spatial import cKDTree
 
 from vmnav.services.mapper import sci
 from vmnav.shared.messages import OccupancyGrid, PoseGraph, VirtualMap
@@ -95,9 +97,9 @@ def observed_cells(pose: tuple[float, float, float], classes: np.ndarray,
     return cells[np.sort(first)]
 
 
-def observation(pose: tuple[float, float, float], pose_cov_world: np.ndarray,
-                centers: np.ndarray, p: VirtualMapParams) -> tuple[np.ndarray, np.ndarray]:
-    """(pose-correlated, independent) covariances, (N, 3) each, of cells with these centres."""
+def _jacobians(pose: tuple[float, float, float], centers: np.ndarray, p: VirtualMapParams
+               ) -> tuple[np.ndarray, np.ndarray]:
+    """(H1 (N, 2, 3), the independent part H2 Q H2^T as (N, 3)) of cells with these centres."""
     dx = centers[:, 0] - pose[0]
     dy = centers[:, 1] - pose[1]
     r = np.hypot(dx, dy)
@@ -108,43 +110,249 @@ def observation(pose: tuple[float, float, float], pose_cov_world: np.ndarray,
     H1[:, 0, 2], H1[:, 1, 2] = -r * s, r * c
     H2 = np.stack([np.stack([-r * s, c], -1), np.stack([r * c, s], -1)], 1)
     Q = np.diag([p.sigma_bearing_rad**2, p.sigma_range_m**2])
-    dep = H1 @ pose_cov_world @ H1.transpose(0, 2, 1)
     ind = H2 @ Q @ H2.transpose(0, 2, 1)
-    return (np.stack([dep[:, 0, 0], dep[:, 0, 1], dep[:, 1, 1]], -1),
-            np.stack([ind[:, 0, 0], ind[:, 0, 1], ind[:, 1, 1]], -1))
+    return H1, np.stack([ind[:, 0, 0], ind[:, 0, 1], ind[:, 1, 1]], -1)
+
+
+def _dependent(H1: np.ndarray, pose_cov_world: np.ndarray) -> np.ndarray:
+    dep = H1 @ pose_cov_world @ H1.transpose(0, 2, 1)
+    return np.stack([dep[:, 0, 0], dep[:, 0, 1], dep[:, 1, 1]], -1)
+
+
+def observation(pose: tuple[float, float, float], pose_cov_world: np.ndarray,
+                centers: np.ndarray, p: VirtualMapParams) -> tuple[np.ndarray, np.ndarray]:
+    """(pose-correlated, independent) covariances, (N, 3) each, of cells with these centres."""
+    H1, ind = _jacobians(pose, centers, p)
+    return _dependent(H1, pose_cov_world), ind
+
+
+@dataclass(frozen=True)
+class Grid:
+    """The coarse grid of one occupancy map: cell classes, origin and cell centres."""
+
+    classes: np.ndarray
+    origin: tuple[float, float]
+    centers: np.ndarray  # (rows * cols, 2)
+
+    @classmethod
+    def of(cls, occupancy: OccupancyGrid, p: VirtualMapParams) -> Grid:
+        classes, origin = classify(occupancy, p.resolution_m, p.occupied_percent, p.free_percent)
+        rows, cols = classes.shape
+        jj, ii = np.meshgrid(np.arange(cols), np.arange(rows))
+        centers = np.column_stack([origin[0] + (jj.reshape(-1) + 0.5) * p.resolution_m,
+                                   origin[1] + (ii.reshape(-1) + 0.5) * p.resolution_m])
+        return cls(classes, (float(origin[0]), float(origin[1])), centers)
+
+    @property
+    def size(self) -> int:
+        return self.classes.size
+
+
+@dataclass(frozen=True)
+class Footprint:
+    """What a keyframe at one pose observes, whatever its covariance: the cells it sees (beam
+    order), their H1 and the independent part of their observation covariance."""
+
+    cells: np.ndarray
+    h1: np.ndarray  # (N, 2, 3)
+    independent: np.ndarray  # (N, 3)
+
+
+def footprint(pose: tuple[float, float, float], grid: Grid, p: VirtualMapParams) -> Footprint:
+    cells = observed_cells(pose, grid.classes, grid.origin, p)
+    h1, ind = _jacobians(pose, grid.centers[cells], p)
+    return Footprint(cells, h1, ind)
+
+
+@dataclass
+class Fusion:
+    """The map's cells while keyframes are fused in: the pose-correlated and independent parts
+    of each cell's covariance, and whether any keyframe has observed it yet."""
+
+    dep: np.ndarray  # (n, 3)
+    ind: np.ndarray  # (n, 3)
+    observed: np.ndarray  # (n,) bool
+
+    @classmethod
+    def prior(cls, n: int, p: VirtualMapParams) -> Fusion:
+        prior = np.array([p.prior_sigma_m**2, 0.0, p.prior_sigma_m**2])
+        return cls(np.zeros((n, 3)), np.tile(prior, (n, 1)), np.zeros(n, dtype=bool))
+
+    def copy(self) -> Fusion:
+        return Fusion(self.dep.copy(), self.ind.copy(), self.observed.copy())
+
+    def add(self, fp: Footprint, theta: float, body_cov: np.ndarray,
+            only: np.ndarray | None = None) -> None:
+        """Fuse one keyframe's observations (of the cells where `only` is True, if given)."""
+        cells, h1, ind_new = fp.cells, fp.h1, fp.independent
+        if only is not None:
+            sel = only[cells]
+            if not sel.any():
+                return
+            cells, h1, ind_new = cells[sel], h1[sel], ind_new[sel]
+        if len(cells) == 0:
+            return
+        d_new = _dependent(h1, _world_cov(theta, np.reshape(body_cov, (3, 3))))
+        first = ~self.observed[cells]
+        self.dep[cells[first]], self.ind[cells[first]] = d_new[first], ind_new[first]
+        again = cells[~first]
+        if len(again):
+            self.dep[again], self.ind[again] = sci.split_ci(self.dep[again], self.ind[again],
+                                                            d_new[~first], ind_new[~first])
+        self.observed[cells] = True
+
+    def total(self, p: VirtualMapParams) -> np.ndarray:
+        """Each cell's covariance (n, 3), capped at the prior when `cap_at_prior`."""
+        total = self.dep + self.ind
+        if p.cap_at_prior:
+            # never less certain than knowing nothing: a cell seen only from badly localised
+            # keyframes keeps the prior
+            prior = np.array([p.prior_sigma_m**2, 0.0, p.prior_sigma_m**2])
+            worse = total[:, 0] * total[:, 2] - total[:, 1] ** 2 > prior[0] * prior[2]
+            total[worse] = prior
+        return total
+
+
+def message(total: np.ndarray, grid: Grid, p: VirtualMapParams, stamp_ns: int) -> VirtualMap:
+    rows, cols = grid.classes.shape
+    return VirtualMap(stamp_ns, grid.origin, p.resolution_m,
+                      total[:, 0].reshape(rows, cols), total[:, 1].reshape(rows, cols),
+                      total[:, 2].reshape(rows, cols), grid.classes.astype(np.int8))
 
 
 def build(graph: PoseGraph, occupancy: OccupancyGrid, p: VirtualMapParams,
           stamp_ns: int) -> VirtualMap:
-    classes, origin = classify(occupancy, p.resolution_m, p.occupied_percent, p.free_percent)
-    rows, cols = classes.shape
-    n = rows * cols
-    prior = np.array([p.prior_sigma_m**2, 0.0, p.prior_sigma_m**2])
-    dep = np.zeros((n, 3))
-    ind = np.tile(prior, (n, 1))  # the prior, until a first observation replaces it
-    observed = np.zeros(n, dtype=bool)
-    jj, ii = np.meshgrid(np.arange(cols), np.arange(rows))
-    centers = np.column_stack([origin[0] + (jj.reshape(-1) + 0.5) * p.resolution_m,
-                               origin[1] + (ii.reshape(-1) + 0.5) * p.resolution_m])
+    grid = Grid.of(occupancy, p)
+    fusion = Fusion.prior(grid.size, p)
     for pose, cov in zip(graph.poses, graph.covariances, strict=True):
-        cells = observed_cells(pose, classes, origin, p)
-        if len(cells) == 0:
-            continue
-        d_new, i_new = observation(pose, _world_cov(pose[2], np.reshape(cov, (3, 3))),
-                                   centers[cells], p)
-        first = ~observed[cells]
-        dep[cells[first]], ind[cells[first]] = d_new[first], i_new[first]
-        again = cells[~first]
-        if len(again):
-            dep[again], ind[again] = sci.split_ci(dep[again], ind[again], d_new[~first],
-                                                  i_new[~first])
-        observed[cells] = True
-    total = dep + ind
-    if p.cap_at_prior:
-        # never less certain than knowing nothing: a cell seen only from badly localised
-        # keyframes keeps the prior
-        worse = total[:, 0] * total[:, 2] - total[:, 1] ** 2 > prior[0] * prior[2]
-        total[worse] = prior
-    return VirtualMap(stamp_ns, (float(origin[0]), float(origin[1])), p.resolution_m,
-                      total[:, 0].reshape(rows, cols), total[:, 1].reshape(rows, cols),
-                      total[:, 2].reshape(rows, cols), classes.astype(np.int8))
+        fusion.add(footprint(pose, grid, p), pose[2], np.asarray(cov))
+    return message(fusion.total(p), grid, p, stamp_ns)
+
+
+@dataclass(frozen=True)
+class Snapshot:
+    """A virtual map built by `IncrementalMap`, with what it was built from: per keyframe (in
+    fusion order) its key, pose and the covariance its observations were fused with."""
+
+    keys: tuple[int, ...]
+    poses: tuple[tuple[float, float, float], ...]
+    covariances: np.ndarray  # (K, 3, 3) body frame
+    fusion: Fusion
+    total: np.ndarray  # (n, 3)
+    logdet: np.ndarray  # (n,)
+
+
+class IncrementalMap:
+    """The virtual map of a sequence of keyframe beliefs on one grid, rebuilt only where they
+    changed: the cells observed by keyframes that are new, gone, moved, or whose covariance
+    changed by more than `tolerance` (|log det| of the 3x3 marginal), are fused again from the
+    prior over every keyframe that observes them, in order; every other cell keeps its value.
+    With tolerance 0 the result equals a full `build` of the same beliefs. Footprints (which
+    cells a keyframe at a pose sees) are kept per (key, pose)."""
+
+    def __init__(self, grid: Grid, p: VirtualMapParams, tolerance: float = 0.0) -> None:
+        self.grid, self.p, self.tolerance = grid, p, tolerance
+        self._footprints: dict[tuple[int, tuple[float, float, float]], Footprint] = {}
+        self._pending = np.zeros(grid.size, dtype=bool)  # cells a regrid changed the view of
+
+    def footprint(self, key: int, pose: tuple[float, float, float]) -> Footprint:
+        pose = (float(pose[0]), float(pose[1]), float(pose[2]))
+        fp = self._footprints.get((key, pose))
+        if fp is None:
+            fp = self._footprints[(key, pose)] = footprint(pose, self.grid, self.p)
+        return fp
+
+    def forget(self, keep: set[tuple[int, tuple[float, float, float]]]) -> None:
+        """Drop the footprints of every (key, pose) not in `keep` (e.g. a previous replan's
+        predicted keyframes, or where a keyframe was before the optimiser moved it)."""
+        self._footprints = {k: v for k, v in self._footprints.items() if k in keep}
+
+    def regrid(self, grid: Grid) -> bool:
+        """Move onto the grid of a newer occupancy map. Footprints change only where a cell
+        became occupied or stopped being so; those are found again, and the next `update`
+        fuses their old and new cells afresh. False (nothing kept) when the new grid has
+        another shape or origin: `build` afresh."""
+        if grid.classes.shape != self.grid.classes.shape or grid.origin != self.grid.origin:
+            self._footprints.clear()
+            self.grid = grid
+            return False
+        changed = ((grid.classes == OCCUPIED) != (self.grid.classes == OCCUPIED)).reshape(-1)
+        self.grid = grid
+        if not changed.any():
+            return True
+        tree = cKDTree(grid.centers[changed])
+        reach = self.p.range_m + self.p.resolution_m * math.sqrt(2.0)
+        for (key, pose), fp in list(self._footprints.items()):
+            if not tree.query_ball_point(pose[:2], reach):
+                continue
+            new = footprint(pose, grid, self.p)
+            if not np.array_equal(new.cells, fp.cells):
+                self._pending[fp.cells] = True
+                self._pending[new.cells] = True
+            self._footprints[(key, pose)] = new
+        return True
+
+    def build(self, keys: Sequence[int], poses: Sequence[tuple[float, float, float]],
+              covariances: np.ndarray) -> Snapshot:
+        fusion = Fusion.prior(self.grid.size, self.p)
+        self._pending = np.zeros(self.grid.size, dtype=bool)
+        for key, pose, cov in zip(keys, poses, covariances, strict=True):
+            fusion.add(self.footprint(key, pose), pose[2], cov)
+        return self._snapshot(keys, poses, np.asarray(covariances), fusion)
+
+    def update(self, base: Snapshot, keys: Sequence[int],
+               poses: Sequence[tuple[float, float, float]], covariances: np.ndarray) -> Snapshot:
+        """The map of these beliefs, from `base` (built on the same grid)."""
+        covariances = np.array(covariances, dtype=float).reshape(-1, 3, 3)
+        old = {k: i for i, k in enumerate(base.keys)}
+        affected, self._pending = self._pending, np.zeros(self.grid.size, dtype=bool)
+        seen = set()
+        base_ld = _logdet3(base.covariances)
+        new_ld = _logdet3(covariances)
+        for i, (key, pose) in enumerate(zip(keys, poses, strict=True)):
+            j = old.get(key)
+            seen.add(key)
+            if j is not None and tuple(base.poses[j]) == tuple(pose) and (
+                    abs(new_ld[i] - base_ld[j]) <= self.tolerance):
+                covariances[i] = base.covariances[j]  # unchanged: keep what the base used
+                continue
+            affected[self.footprint(key, pose).cells] = True
+            if j is not None:
+                affected[self.footprint(key, base.poses[j]).cells] = True
+        for key, pose in zip(base.keys, base.poses, strict=True):
+            if key not in seen:
+                affected[self.footprint(key, pose).cells] = True
+        fusion = base.fusion.copy()
+        fusion.dep[affected] = 0.0
+        fusion.ind[affected] = Fusion.prior(1, self.p).ind[0]
+        fusion.observed[affected] = False
+        if affected.any():
+            for key, pose, cov in zip(keys, poses, covariances, strict=True):
+                fusion.add(self.footprint(key, pose), pose[2], cov, only=affected)
+        return self._snapshot(keys, poses, covariances, fusion, base, affected)
+
+    def _snapshot(self, keys: Sequence[int], poses: Sequence[tuple[float, float, float]],
+                  covariances: np.ndarray, fusion: Fusion, base: Snapshot | None = None,
+                  affected: np.ndarray | None = None) -> Snapshot:
+        if base is None or affected is None:
+            total = fusion.total(self.p)
+            logdet = np.log(total[:, 0] * total[:, 2] - total[:, 1] ** 2)
+        else:
+            total, logdet = base.total.copy(), base.logdet.copy()
+            part = Fusion(fusion.dep[affected], fusion.ind[affected], fusion.observed[affected])
+            total[affected] = part.total(self.p)
+            t = total[affected]
+            logdet[affected] = np.log(t[:, 0] * t[:, 2] - t[:, 1] ** 2)
+        return Snapshot(tuple(keys), tuple(tuple(map(float, q)) for q in poses),
+                        np.asarray(covariances, dtype=float).reshape(-1, 3, 3), fusion, total,
+                        logdet)
+
+    def message(self, snap: Snapshot, stamp_ns: int) -> VirtualMap:
+        return message(snap.total, self.grid, self.p, stamp_ns)
+
+
+def _logdet3(covariances: np.ndarray) -> np.ndarray:
+    c = np.asarray(covariances, dtype=float).reshape(-1, 3, 3)
+    if len(c) == 0:
+        return np.zeros(0)
+    return np.linalg.slogdet(c)[1]

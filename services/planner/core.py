@@ -1,10 +1,11 @@
 """The planner service: receding-horizon planning under uncertainty (paper Sec. IV-B, IV-C).
 
-inputs:  slam/pose, slam/occupancy, map/virtual, mission/goal
+inputs:  slam/pose, slam/occupancy, map/virtual, mission/goal, and what the strategy requires
+         besides (`em`: slam/graph)
 outputs: planner/candidates, planner/path (per replan), planner/timing
 
-Once it holds a goal, a pose, an occupancy map (and, for `vm`, the virtual map), it grows the
-roadmap (once per mission), then replans:
+Once it holds a goal, a pose, an occupancy map and what its strategy requires (`vm`: the
+virtual map; `em`: the SLAM graph), it grows the roadmap (once per mission), then replans:
 
   1. A* from the estimated position to the goal: the shortest path;
   2. actions: N_sd shortest-distance targets along it, N_pr place-revisiting targets (Alg. 1);
@@ -15,20 +16,31 @@ roadmap (once per mission), then replans:
      blocks the path ahead; the last path ends at the goal.
 
 Nothing here reads a clock except for `planner/timing`; the roadmap and the k-means are seeded.
+A replan that cannot go on raises a `PlanningError` (failures.py); the planner publishes it as a
+path of kind "none" with the failure's code and reason, and stops.
 """
 
 from __future__ import annotations
 
 import math
 import time
-from collections.abc import Sequence
-from dataclasses import dataclass
+from collections.abc import Iterator, Sequence
+from contextlib import contextmanager
+from dataclasses import dataclass, field
 
 import numpy as np
 
 from vmnav.services.planner import actions as act
+from vmnav.services.planner.failures import (
+    GoalOccupied,
+    GoalOutsideMap,
+    NoPathFound,
+    PlanningError,
+    StartOccupied,
+    TooManyReplans,
+)
 from vmnav.services.planner.roadmap import ClearanceMap, Roadmap, build_prm, polyline_samples
-from vmnav.services.planner.strategies import Strategy, choose
+from vmnav.services.planner.strategies import Beliefs, Strategy, choose
 from vmnav.services.planner.utility import CostMap
 from vmnav.shared import topics
 from vmnav.shared.bus import Envelope
@@ -40,12 +52,40 @@ from vmnav.shared.messages import (
     OccupancyGrid,
     PlannedPath,
     PoseEstimate,
+    PoseGraph,
     Timing,
 )
 
 
-class PlanningError(Exception):
-    """A replan cannot go on: the reason ends the mission."""
+@dataclass(frozen=True)
+class Option:
+    """One candidate of a replan: its action, the whole path it is scored on (vehicle, target,
+    goal), the part the vehicle follows (vehicle to target), and whether the target is the
+    goal."""
+
+    action: act.Action
+    path: np.ndarray
+    followed: np.ndarray
+    final: bool
+
+
+@dataclass
+class Stopwatch:
+    """Wall times of a replan's parts, summed per name: the only clock the planner reads."""
+
+    totals: dict[str, float] = field(default_factory=dict)
+
+    @contextmanager
+    def time(self, name: str) -> Iterator[None]:
+        t0 = time.perf_counter()
+        try:
+            yield
+        finally:
+            self.totals[name] = self.totals.get(name, 0.0) + time.perf_counter() - t0
+
+    def envelopes(self, topic: str, t_ns: int) -> list[Envelope]:
+        return [Envelope.wrap(topic, t_ns, Timing(name=n, wall_s=s))
+                for n, s in self.totals.items()]
 
 
 @dataclass
@@ -69,14 +109,18 @@ def occupied_points(clearance: ClearanceMap, cell_m: float) -> np.ndarray:
     return (cells + 0.5) * cell_m
 
 
-class Planner:
-    inputs = (topics.SLAM_POSE, topics.SLAM_OCCUPANCY, topics.VIRTUAL_MAP, topics.GOAL)
+BASE_INPUTS = (topics.SLAM_POSE, topics.SLAM_OCCUPANCY, topics.VIRTUAL_MAP, topics.GOAL)
 
+
+class Planner:
     def __init__(self, name: str, cfg: PlannerConfig, strategy: Strategy,
                  bounds_m: tuple[float, float, float, float], seed: int) -> None:
         self.name, self.cfg, self.strategy = name, cfg, strategy
         self.bounds, self.seed = bounds_m, seed
+        # subscribe to what the strategy requires only when it does
+        self.inputs = BASE_INPUTS + tuple(t for t in strategy.requires if t not in BASE_INPUTS)
         self.outputs = (topics.CANDIDATES, topics.PATH, topics.timing(name))
+        self.graph: PoseGraph | None = None
         self.goal: Goal | None = None
         self.pose: PoseEstimate | None = None
         self.occupancy: OccupancyGrid | None = None
@@ -101,9 +145,13 @@ class Planner:
                 self.costmap = CostMap(env.decode())
             elif env.topic == topics.GOAL:
                 self.goal = env.decode()
+            elif env.topic == topics.SLAM_GRAPH:
+                self.graph = env.decode()
         if self.finished or self.goal is None or self.pose is None or self.occupancy is None:
             return []
-        if self.strategy.needs_virtual_map and self.costmap is None:
+        have = {topics.VIRTUAL_MAP: self.costmap is not None,
+                topics.SLAM_GRAPH: self.graph is not None}
+        if not all(have.get(t, True) for t in self.strategy.requires):
             return []
         out: list[Envelope] = []
         try:
@@ -114,11 +162,9 @@ class Planner:
         except PlanningError as exc:
             self.finished = True
             out.append(Envelope.wrap(topics.PATH, t_ns, PlannedPath(
-                replan=self.replans, kind="none", waypoint=(0.0, 0.0), path=(), reason=str(exc))))
+                replan=self.replans, kind="none", waypoint=(0.0, 0.0), path=(), reason=str(exc),
+                failure=exc.code)))
         return out
-
-    def _timing(self, t_ns: int, name: str, wall_s: float, out: list[Envelope]) -> None:
-        out.append(Envelope.wrap(topics.timing(self.name), t_ns, Timing(name=name, wall_s=wall_s)))
 
     # -- the map and the roadmap
 
@@ -133,11 +179,13 @@ class Planner:
                                       self.bounds)
         if self.roadmap is None:
             self._check_ends()
-            wall0 = time.perf_counter()
-            xy, edges = build_prm(self.clearance, cfg.roadmap_milestones, cfg.roadmap_neighbors,
-                                  self.seed, cfg.edge_step_m, cfg.roadmap_star)
-            self.roadmap = Roadmap(xy, edges, cfg.edge_step_m, cfg.connect_neighbors)
-            self._timing(t_ns, "roadmap", time.perf_counter() - wall0, out)
+            watch = Stopwatch()
+            with watch.time("roadmap"):
+                xy, edges = build_prm(self.clearance, cfg.roadmap_milestones,
+                                      cfg.roadmap_neighbors, self.seed, cfg.edge_step_m,
+                                      cfg.roadmap_star)
+                self.roadmap = Roadmap(xy, edges, cfg.edge_step_m, cfg.connect_neighbors)
+            out += watch.envelopes(topics.timing(self.name), t_ns)
         self.roadmap.update(self.clearance)
         return self._path_blocked()
 
@@ -146,14 +194,14 @@ class Planner:
         goal = np.array([self.goal.x_m, self.goal.y_m])
         x0, y0, x1, y1 = self.bounds
         if not (x0 <= goal[0] <= x1 and y0 <= goal[1] <= y1):
-            raise PlanningError(f"the goal {_xy(goal)} is outside the map "
+            raise GoalOutsideMap(f"the goal {_xy(goal)} is outside the map "
                                 f"({x0:g}..{x1:g} m by {y0:g}..{y1:g} m)")
         if not self.clearance.free(goal[None])[0]:
-            raise PlanningError(f"the goal {_xy(goal)} lies inside an obstacle of the occupancy "
+            raise GoalOccupied(f"the goal {_xy(goal)} lies inside an obstacle of the occupancy "
                                 f"map or within the {self.cfg.clearance_m:g} m clearance of one")
         here = np.array([self.pose.x_m, self.pose.y_m])
         if not self.clearance.free(here[None], clearance=False)[0]:
-            raise PlanningError(f"the vehicle's estimated position {_xy(here)} lies outside the "
+            raise StartOccupied(f"the vehicle's estimated position {_xy(here)} lies outside the "
                                 "map or inside an obstacle of the occupancy map")
 
     def _path_blocked(self) -> bool:
@@ -185,64 +233,66 @@ class Planner:
 
     def _replan(self, t_ns: int, trigger: str, out: list[Envelope]) -> None:
         cfg = self.cfg
-        assert self.pose is not None and self.goal is not None and self.roadmap is not None
-        assert self.clearance is not None
+        assert self.pose is not None and self.goal is not None
         if self.replans >= cfg.max_replans:
-            raise PlanningError(f"no arrival after {cfg.max_replans} replans "
-                                "(planner.max_replans)")
-        here = np.array([self.pose.x_m, self.pose.y_m])
-        goal = np.array([self.goal.x_m, self.goal.y_m])
-        wall0 = time.perf_counter()
-        astar_s = 0.0
-        t0 = time.perf_counter()
-        sd = self.roadmap.shortest(here, goal, p_clearance=False)
-        astar_s += time.perf_counter() - t0
-        if sd is None:
-            raise PlanningError(
-                f"no path from {_xy(here)} to the goal {_xy(goal)} through the roadmap "
-                f"({len(self.roadmap.xy)} milestones, {cfg.clearance_m:g} m clearance)")
-        options: list[tuple[act.Action, np.ndarray, np.ndarray, bool]] = []
-        for a in act.shortest_distance_actions(sd.points, cfg.d_sd_m, cfg.n_sd):
-            along = self._along(sd.points, np.array(a.xy))
-            final = along >= sd.length_m - 1e-9
-            options.append((a, sd.points, act.cut_at(sd.points, along), final))
-        t1 = time.perf_counter()
-        revisits = self._place_revisiting(here, sd.points)
-        actions_s = time.perf_counter() - t1
-        for a in revisits:
-            t0 = time.perf_counter()
-            w = np.array(a.xy)
-            first = self.roadmap.shortest(here, w, p_clearance=False)
-            rest = self.roadmap.shortest(w, goal) if first is not None else None
-            astar_s += time.perf_counter() - t0
-            if first is None or rest is None:
-                continue
-            options.append((a, np.vstack([first.points, rest.points[1:]]), first.points, False))
-        t2 = time.perf_counter()
-        scored = self.strategy.score([o[1] for o in options], self.costmap)
-        utility_s = time.perf_counter() - t2
+            raise TooManyReplans(f"no arrival after {cfg.max_replans} replans "
+                                 "(planner.max_replans)")
+        watch = Stopwatch()
+        with watch.time("replan"):
+            options = self._options(watch)
+            beliefs = Beliefs(self.costmap, self.graph, self.occupancy, self.clearance)
+            with watch.time("utility"):
+                scored = self.strategy.score([o.path for o in options], beliefs)
         best = choose(scored)
-        action, full, followed, final = options[best]
-        self.current = Current(np.array(action.xy), followed, final)
-        if action.kind == "pr":
-            self.visited.append(np.array(action.xy))
+        chosen = options[best]
+        self.current = Current(np.array(chosen.action.xy), chosen.followed, chosen.final)
+        if chosen.action.kind == "pr":
+            self.visited.append(np.array(chosen.action.xy))
         self.replans += 1
         cands = tuple(
-            Candidate(kind=a.kind, waypoint=a.xy, heading_rad=a.heading_rad,
-                      path=tuple(map(tuple, np.round(p, 4).tolist())),
+            Candidate(kind=o.action.kind, waypoint=o.action.xy, heading_rad=o.action.heading_rad,
+                      path=tuple(map(tuple, np.round(o.path, 4).tolist())),
                       uncertainty=s.terms.uncertainty, length_m=s.terms.length_m,
                       utility=s.utility)
-            for (a, p, _, _), s in zip(options, scored, strict=True))
+            for o, s in zip(options, scored, strict=True))
         out.append(Envelope.wrap(topics.CANDIDATES, t_ns, Candidates(
             replan=self.replans, strategy=self.strategy.name, candidates=cands, chosen=best)))
         out.append(Envelope.wrap(topics.PATH, t_ns, PlannedPath(
-            replan=self.replans, kind=action.kind, waypoint=action.xy,
-            path=tuple(map(tuple, np.round(followed, 4).tolist())), final=final,
+            replan=self.replans, kind=chosen.action.kind, waypoint=chosen.action.xy,
+            path=tuple(map(tuple, np.round(chosen.followed, 4).tolist())), final=chosen.final,
             trigger=trigger)))
-        self._timing(t_ns, "utility", utility_s, out)
-        self._timing(t_ns, "astar", astar_s, out)
-        self._timing(t_ns, "actions", actions_s, out)
-        self._timing(t_ns, "replan", time.perf_counter() - wall0, out)
+        out += watch.envelopes(topics.timing(self.name), t_ns)
+
+    def _options(self, watch: Stopwatch) -> list[Option]:
+        """The replan's candidates: the shortest-distance actions along the A* path to the
+        goal, then the place-revisiting ones that the roadmap reaches."""
+        cfg = self.cfg
+        assert self.pose is not None and self.goal is not None and self.roadmap is not None
+        here = np.array([self.pose.x_m, self.pose.y_m])
+        goal = np.array([self.goal.x_m, self.goal.y_m])
+        with watch.time("astar"):
+            sd = self.roadmap.shortest(here, goal, p_clearance=False)
+        if sd is None:
+            raise NoPathFound(
+                f"no path from {_xy(here)} to the goal {_xy(goal)} through the roadmap "
+                f"({len(self.roadmap.xy)} milestones, {cfg.clearance_m:g} m clearance)")
+        options: list[Option] = []
+        for a in act.shortest_distance_actions(sd.points, cfg.d_sd_m, cfg.n_sd):
+            along = self._along(sd.points, np.array(a.xy))
+            final = along >= sd.length_m - 1e-9
+            options.append(Option(a, sd.points, act.cut_at(sd.points, along), final))
+        with watch.time("actions"):
+            revisits = self._place_revisiting(here, sd.points)
+        for a in revisits:
+            w = np.array(a.xy)
+            with watch.time("astar"):
+                first = self.roadmap.shortest(here, w, p_clearance=False)
+                rest = self.roadmap.shortest(w, goal) if first is not None else None
+            if first is None or rest is None:
+                continue
+            options.append(Option(a, np.vstack([first.points, rest.points[1:]]), first.points,
+                                  False))
+        return options
 
     @staticmethod
     def _along(path: np.ndarray, point: np.ndarray) -> float:

@@ -1,23 +1,32 @@
 """How a replan chooses among its candidate paths: one small interface, strategies by name.
 
 - `vm`: the paper's virtual-map utility, U = - sum log det Sigma_v - alpha * length; argmax.
+- `vm-rel`: the same, each crossed cell counted relative to the map's best cell (utility.py),
+  so that length is never a reward.
 - `sd`: shortest distance: only the shortest-distance actions, U = - length.
-- `em`: full EM belief propagation over the same candidates; not written yet (the next wave).
+- `em`: full belief propagation along every candidate (em.py), U = - sum over the map of
+  log det Sigma_v' - alpha * length.
 
-Every strategy reports the same terms (virtual-map uncertainty, length) for its candidates, so a
-recording shows what the virtual map would have said of an `sd` path too.
+Every strategy reports its terms (uncertainty, length) for its candidates; `sd` reports what the
+virtual map would have said of its path, so a recording shows that too.
 """
 
 from __future__ import annotations
 
 from collections.abc import Sequence
 from dataclasses import dataclass
-from typing import Protocol
+from typing import TYPE_CHECKING, Protocol
 
 import numpy as np
 
-from vmnav.services.planner.utility import CostMap, Terms, utility
+from vmnav.services.planner.utility import CostMap, Terms, path_length, utility
+from vmnav.shared import topics
 from vmnav.shared.errors import ConfigError
+from vmnav.shared.messages import OccupancyGrid, PoseGraph
+
+if TYPE_CHECKING:
+    from vmnav.services.planner.em import EmParams
+    from vmnav.services.planner.roadmap import ClearanceMap
 
 
 @dataclass(frozen=True)
@@ -26,64 +35,72 @@ class Scored:
     utility: float
 
 
+@dataclass(frozen=True)
+class Beliefs:
+    """What a strategy may read at a replan: the latest of each planner input."""
+
+    costmap: CostMap | None = None
+    graph: PoseGraph | None = None
+    occupancy: OccupancyGrid | None = None
+    clearance: ClearanceMap | None = None
+
+
 class Strategy(Protocol):
     name: str
-    needs_virtual_map: bool
+    requires: tuple[str, ...]  # topics it cannot plan without (beyond pose, occupancy, goal)
     uses_revisits: bool  # whether place-revisiting candidates are generated for it
 
-    def score(self, paths: Sequence[np.ndarray], costmap: CostMap | None) -> list[Scored]: ...
-
-
-def _terms(path: np.ndarray, costmap: CostMap | None, step_m: float) -> Terms:
-    if costmap is not None:
-        return costmap.terms(path, step_m)
-    length = float(np.hypot(*np.diff(np.asarray(path, dtype=float), axis=0).T).sum())
-    return Terms(0.0, length, 0)
+    def score(self, paths: Sequence[np.ndarray], beliefs: Beliefs) -> list[Scored]: ...
 
 
 @dataclass(frozen=True)
 class VirtualMapStrategy:
     alpha_per_m: float
     step_m: float
-    name: str = "vm"
-    needs_virtual_map: bool = True
+    relative: bool = False  # vm-rel
     uses_revisits: bool = True
+    requires: tuple[str, ...] = (topics.VIRTUAL_MAP,)
 
-    def score(self, paths: Sequence[np.ndarray], costmap: CostMap | None) -> list[Scored]:
-        assert costmap is not None
-        out = []
-        for p in paths:
-            t = costmap.terms(p, self.step_m)
-            out.append(Scored(t, utility(t, self.alpha_per_m)))
-        return out
+    @property
+    def name(self) -> str:
+        return "vm-rel" if self.relative else "vm"
+
+    def score(self, paths: Sequence[np.ndarray], beliefs: Beliefs) -> list[Scored]:
+        assert beliefs.costmap is not None
+        terms = beliefs.costmap.terms_of(paths, self.step_m, self.relative)
+        return [Scored(t, utility(t, self.alpha_per_m)) for t in terms]
 
 
 @dataclass(frozen=True)
 class ShortestDistanceStrategy:
     step_m: float
     name: str = "sd"
-    needs_virtual_map: bool = False
+    requires: tuple[str, ...] = ()
     uses_revisits: bool = False
 
-    def score(self, paths: Sequence[np.ndarray], costmap: CostMap | None) -> list[Scored]:
-        out = []
-        for p in paths:
-            t = _terms(p, costmap, self.step_m)
-            out.append(Scored(t, -t.length_m))
-        return out
+    def score(self, paths: Sequence[np.ndarray], beliefs: Beliefs) -> list[Scored]:
+        if beliefs.costmap is not None:
+            terms = beliefs.costmap.terms_of(paths, self.step_m)
+        else:
+            terms = [Terms(0.0, path_length(p), 0) for p in paths]
+        return [Scored(t, -t.length_m) for t in terms]
 
 
-STRATEGIES = ("vm", "sd")
+STRATEGIES = ("vm", "vm-rel", "sd", "em")
 
 
-def make_strategy(name: str, alpha_per_m: float, step_m: float) -> Strategy:
-    if name == "vm":
-        return VirtualMapStrategy(alpha_per_m, step_m)
+def make_strategy(name: str, alpha_per_m: float, step_m: float,
+                  em: EmParams | None = None) -> Strategy:
+    if name in ("vm", "vm-rel"):
+        return VirtualMapStrategy(alpha_per_m, step_m, relative=name == "vm-rel")
     if name == "sd":
         return ShortestDistanceStrategy(step_m)
     if name == "em":
-        raise ConfigError("planner strategy 'em' (full belief propagation) is not written yet; "
-                          "use vm or sd")
+        if em is None:
+            raise ConfigError("planner strategy 'em' needs its parameters (EmParams)")
+        from vmnav.services.planner.em import EmStrategy
+
+        return EmStrategy(em)
     raise ConfigError(f"unknown planner strategy {name!r}; use one of {', '.join(STRATEGIES)}")
 
 

@@ -2,25 +2,68 @@
 
     U(X) = - sum over the virtual-map cells X crosses of log det Sigma_v  -  alpha * length(X)
 
-A path crosses a cell when one of its samples (every `step_m`) falls in it; each cell counts once
-per path. Cells outside the virtual map are not counted.
+A path crosses a cell when one of its samples (every `step_m` of arc length, and its vertices)
+falls in it; each cell counts once per path. Cells outside the virtual map are not counted.
+All candidates of a replan are sampled and looked up in one vectorised pass (`terms_of`).
+
+`vm-rel` counts each crossed cell relative to the best observed cell of the map, L_min:
+
+    U_rel(X) = - sum over crossed cells of (log det Sigma_v - L_min)  -  alpha * length(X)
+
+so that no cell cost is negative and length is never a reward (issue 12: on a well-localised map
+the paper's sum rewards every extra cell). An unobserved cell holds the prior, the map's worst
+value, so L_min over all cells is L_min over the observed ones.
 """
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import dataclass
 
 import numpy as np
 
-from vmnav.services.planner.roadmap import polyline_samples
 from vmnav.shared.messages import VirtualMap
 
 
 @dataclass(frozen=True)
 class Terms:
-    uncertainty: float  # sum of log det over the crossed cells
+    uncertainty: float  # sum of log det over the crossed cells (vm-rel: minus L_min each)
     length_m: float
     cells: int
+
+
+def path_length(path: np.ndarray) -> float:
+    return float(np.hypot(*np.diff(np.asarray(path, dtype=float), axis=0).T).sum())
+
+
+def samples_of(paths: Sequence[np.ndarray], step_m: float) -> tuple[np.ndarray, np.ndarray]:
+    """Points along every polyline, every `step_m` of its arc length, and its vertices: (points
+    (N, 2), index of the path of each point)."""
+    verts = [np.asarray(p, dtype=float).reshape(-1, 2) for p in paths]
+    counts = np.array([len(v) for v in verts])
+    V = np.concatenate(verts) if verts else np.zeros((0, 2))
+    pid_v = np.repeat(np.arange(len(verts)), counts)
+    seg = np.hypot(*np.diff(V, axis=0).T) if len(V) > 1 else np.zeros(0)
+    seg[pid_v[1:] != pid_v[:-1]] = 0.0  # no segment between two paths
+    cum = np.concatenate([[0.0], np.cumsum(seg)])
+    first = np.concatenate([[0], np.cumsum(counts)[:-1]])
+    cum -= np.repeat(cum[first], counts)  # arc length within each path
+    total = cum[first + counts - 1]
+    n = np.ceil(total / step_m).astype(np.int64)
+    pid_s = np.repeat(np.arange(len(verts)), n)
+    s = (np.arange(n.sum()) - np.repeat(np.cumsum(n) - n, n)) * step_m
+    # the segment of each sample: its path's last vertex at or before it, never the last vertex
+    offset = np.cumsum(total + 1.0) - (total + 1.0)
+    j = np.searchsorted(cum + np.repeat(offset, counts), s + offset[pid_s], side="right") - 1
+    j = np.clip(j, first[pid_s], first[pid_s] + np.maximum(counts[pid_s] - 2, 0))
+    nxt = np.minimum(j + 1, first[pid_s] + counts[pid_s] - 1)
+    dc = cum[nxt] - cum[j]
+    with np.errstate(invalid="ignore", divide="ignore"):
+        f = np.where(dc > 0, (s - cum[j]) / dc, 0.0)
+    vx, vy = V[:, 0].copy(), V[:, 1].copy()
+    x0, y0 = vx[j], vy[j]
+    pts = np.column_stack([x0 + f * (vx[nxt] - x0), y0 + f * (vy[nxt] - y0)])
+    return np.vstack([pts, V]), np.concatenate([pid_s, pid_v])
 
 
 class CostMap:
@@ -31,18 +74,35 @@ class CostMap:
         self.res = float(vmap.resolution_m)
         self.shape = np.shape(vmap.cov_xx)
         self.logdet = np.asarray(vmap.logdet, dtype=float).reshape(-1)
+        self.logdet_min = float(self.logdet.min()) if self.logdet.size else 0.0
 
-    def crossed_cells(self, path: np.ndarray, step_m: float) -> np.ndarray:
-        pts = polyline_samples(path, step_m)
+    def crossed(self, paths: Sequence[np.ndarray], step_m: float
+                ) -> tuple[np.ndarray, np.ndarray]:
+        """(path index, flat cell) of every cell a path crosses, each once per path."""
+        pts, pid = samples_of(paths, step_m)
         ij = np.floor((pts - self.origin) / self.res).astype(np.int64)
         rows, cols = self.shape
         inside = (ij[:, 1] >= 0) & (ij[:, 1] < rows) & (ij[:, 0] >= 0) & (ij[:, 0] < cols)
-        return np.unique(ij[inside, 1] * cols + ij[inside, 0])
+        n = rows * cols
+        key = np.sort(pid[inside] * n + ij[inside, 1] * cols + ij[inside, 0])
+        key = key[np.concatenate([[True], key[1:] != key[:-1]])] if len(key) else key
+        return key // n, key % n  # (np.unique hashes integers: ten times slower here)
+
+    def crossed_cells(self, path: np.ndarray, step_m: float) -> np.ndarray:
+        return self.crossed([path], step_m)[1]
+
+    def terms_of(self, paths: Sequence[np.ndarray], step_m: float,
+                 relative: bool = False) -> list[Terms]:
+        """The terms of every path; `relative`: each cell's log det minus the map's L_min."""
+        pid, cells = self.crossed(paths, step_m)
+        cost = self.logdet[cells] - self.logdet_min if relative else self.logdet[cells]
+        sums = np.bincount(pid, weights=cost, minlength=len(paths))
+        counts = np.bincount(pid, minlength=len(paths))
+        return [Terms(float(u), path_length(p), int(c))
+                for u, p, c in zip(sums, paths, counts, strict=True)]
 
     def terms(self, path: np.ndarray, step_m: float) -> Terms:
-        cells = self.crossed_cells(path, step_m)
-        length = float(np.hypot(*np.diff(np.asarray(path, dtype=float), axis=0).T).sum())
-        return Terms(float(self.logdet[cells].sum()), length, len(cells))
+        return self.terms_of([path], step_m)[0]
 
 
 def utility(terms: Terms, alpha_per_m: float) -> float:
