@@ -310,8 +310,10 @@ class MapperConfig(_Section):
 class PlannerConfig(_Section):
     """The receding-horizon planner (paper Sec. IV-B, IV-C, Algorithm 1)."""
 
-    strategy: str = Field("vm", pattern="^(vm|sd|em)$", description="vm: virtual-map utility; "
-                          "sd: shortest distance; em: belief propagation (not written yet)")
+    strategy: str = Field("vm", pattern="^(vm|vm-rel|sd|em)$", description="vm: the paper's "
+                          "virtual-map utility; vm-rel: each crossed cell counted relative to "
+                          "the map's best cell (length never a reward); sd: shortest distance; "
+                          "em: full belief propagation (the `em` section)")
     d_sd_m: float = Field(25.0, gt=0, description="paper: shortest-distance action this far "
                           "along the A* path")
     n_sd: int = Field(1, ge=1, description="paper: N_sd = 1 (more: at 2 d_sd, 3 d_sd, ...)")
@@ -349,6 +351,24 @@ class PlannerConfig(_Section):
     max_replans: int = Field(500, ge=1, description="a mission that needs more fails")
 
 
+class EmConfig(_Section):
+    """The EM baseline planner: belief propagation along each candidate (the paper's Sec. V
+    comparison, after Wang & Englot's EM exploration as in Bruce). Keyframe rule and factor
+    noise are the SLAM's own (`slam`); alpha is `planner.alpha_per_m`."""
+
+    p_detect: float = Field(0.3, gt=0, le=1, description="Bruce: probability that a predicted "
+                            "scan match is found; a predicted loop's noise is the loop noise / "
+                            "p_detect (sigmas x sqrt(1 / p_detect))")
+    min_points: int = Field(50, ge=1, description="Bruce: map points a match needs; a predicted "
+                            "keyframe gets an ICP factor (and may close a loop) when it sees at "
+                            "least min_points / p_detect of them")
+    point_voxel_m: float = Field(0.5, gt=0, description="Bruce: the map points (here the "
+                                 "occupancy map's obstacle cells) down-sampled to this")
+    marginal_tolerance: float = Field(0.01, ge=0, description="a keyframe's marginal counts as "
+                                      "changed (and the virtual-map cells it observes are fused "
+                                      "again) when its log det moves by more than this")
+
+
 class MissionConfig(_Section):
     world: str = Field("marina", description="built-in world name or a world .toml file")
     route: str = Field("explore", description="'explore', 'goal1' / 'goal2' / 'goal3' (a "
@@ -375,6 +395,7 @@ class VmnavConfig(BaseSettings):
     slam: SlamConfig = SlamConfig()
     mapper: MapperConfig = MapperConfig()
     planner: PlannerConfig = PlannerConfig()
+    em: EmConfig = EmConfig()
     mission: MissionConfig = MissionConfig()
 
     def with_overrides(self, **sections: dict[str, Any]) -> VmnavConfig:

@@ -22,6 +22,7 @@ from __future__ import annotations
 import math
 from collections.abc import Sequence
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 from scipy.spatial import cKDTree
@@ -193,13 +194,8 @@ class Fusion:
         if len(cells) == 0:
             return
         d_new = _dependent(h1, _world_cov(theta, np.reshape(body_cov, (3, 3))))
-        first = ~self.observed[cells]
-        self.dep[cells[first]], self.ind[cells[first]] = d_new[first], ind_new[first]
-        again = cells[~first]
-        if len(again):
-            self.dep[again], self.ind[again] = sci.split_ci(self.dep[again], self.ind[again],
-                                                            d_new[~first], ind_new[~first])
-        self.observed[cells] = True
+        # a first observation replaces the prior, later ones are fused by split CI (compiled)
+        sci.fuse_into(self.dep, self.ind, self.observed, cells, d_new, ind_new, sci.WEIGHTS)
 
     def total(self, p: VirtualMapParams) -> np.ndarray:
         """Each cell's covariance (n, 3), capped at the prior when `cap_at_prior`."""
@@ -254,6 +250,7 @@ class IncrementalMap:
         self.grid, self.p, self.tolerance = grid, p, tolerance
         self._footprints: dict[tuple[int, tuple[float, float, float]], Footprint] = {}
         self._pending = np.zeros(grid.size, dtype=bool)  # cells a regrid changed the view of
+        self._stacked: tuple[list[Any], tuple[np.ndarray, ...]] | None = None
 
     def footprint(self, key: int, pose: tuple[float, float, float]) -> Footprint:
         pose = (float(pose[0]), float(pose[1]), float(pose[2]))
@@ -266,6 +263,7 @@ class IncrementalMap:
         """Drop the footprints of every (key, pose) not in `keep` (e.g. a previous replan's
         predicted keyframes, or where a keyframe was before the optimiser moved it)."""
         self._footprints = {k: v for k, v in self._footprints.items() if k in keep}
+        self._stacked = None
 
     def regrid(self, grid: Grid) -> bool:
         """Move onto the grid of a newer occupancy map. Footprints change only where a cell
@@ -274,10 +272,10 @@ class IncrementalMap:
         another shape or origin: `build` afresh."""
         if grid.classes.shape != self.grid.classes.shape or grid.origin != self.grid.origin:
             self._footprints.clear()
-            self.grid = grid
+            self.grid, self._stacked = grid, None
             return False
         changed = ((grid.classes == OCCUPIED) != (self.grid.classes == OCCUPIED)).reshape(-1)
-        self.grid = grid
+        self.grid, self._stacked = grid, None
         if not changed.any():
             return True
         tree = cKDTree(grid.centers[changed])
@@ -294,11 +292,53 @@ class IncrementalMap:
 
     def build(self, keys: Sequence[int], poses: Sequence[tuple[float, float, float]],
               covariances: np.ndarray) -> Snapshot:
+        covariances = np.array(covariances, dtype=float).reshape(-1, 3, 3)
         fusion = Fusion.prior(self.grid.size, self.p)
         self._pending = np.zeros(self.grid.size, dtype=bool)
-        for key, pose, cov in zip(keys, poses, covariances, strict=True):
-            fusion.add(self.footprint(key, pose), pose[2], cov)
-        return self._snapshot(keys, poses, np.asarray(covariances), fusion)
+        self._fuse(fusion, keys, poses, covariances, np.ones(self.grid.size, dtype=bool))
+        return self._snapshot(keys, poses, covariances, fusion)
+
+    def _stack(self, keys: Sequence[int], poses: Sequence[tuple[float, float, float]]
+               ) -> tuple[np.ndarray, ...]:
+        """The footprints of these keyframes end to end: (starts, cells, a, b, independent);
+        the longest stack built before that is a prefix of this one is reused."""
+        pairs = [(int(k), (float(q[0]), float(q[1]), float(q[2])))
+                 for k, q in zip(keys, poses, strict=True)]
+        done, parts = 0, []
+        if self._stacked is not None and pairs[:len(self._stacked[0])] == self._stacked[0]:
+            done = len(self._stacked[0])
+            parts.append(self._stacked[1])
+        fps = [self.footprint(k, q) for k, q in pairs[done:]]
+        if fps:
+            cells = np.concatenate([fp.cells for fp in fps]).astype(np.int64)
+            h1 = np.concatenate([fp.h1 for fp in fps])
+            ind = np.concatenate([fp.independent for fp in fps])
+            lengths = np.array([len(fp.cells) for fp in fps], dtype=np.int64)
+            parts.append((lengths, cells, np.ascontiguousarray(h1[:, 0, 2]),
+                          np.ascontiguousarray(h1[:, 1, 2]), ind))
+        if len(parts) == 2:
+            stacked = tuple(np.concatenate([a, b]) for a, b in zip(*parts, strict=True))
+        elif parts:
+            stacked = parts[0]
+        else:
+            stacked = (np.zeros(0, np.int64), np.zeros(0, np.int64), np.zeros(0), np.zeros(0),
+                       np.zeros((0, 3)))
+        if done == 0 or len(pairs) < 2 * done:  # keep the graph's stack, not a candidate's
+            self._stacked = (pairs, stacked)
+        return stacked
+
+    def _fuse(self, fusion: Fusion, keys: Sequence[int],
+              poses: Sequence[tuple[float, float, float]], covariances: np.ndarray,
+              only: np.ndarray) -> None:
+        lengths, cells, a, b, ind = self._stack(keys, poses)
+        starts = np.concatenate([[0], np.cumsum(lengths)]).astype(np.int64)
+        theta = np.array([q[2] for q in poses], dtype=float)
+        c, s = np.cos(theta), np.sin(theta)
+        R = np.zeros((len(theta), 3, 3))
+        R[:, 0, 0], R[:, 0, 1], R[:, 1, 0], R[:, 1, 1], R[:, 2, 2] = c, -s, s, c, 1.0
+        world = R @ covariances @ R.transpose(0, 2, 1)
+        sci.fuse_keyframes(fusion.dep, fusion.ind, fusion.observed, starts, cells, a, b, ind,
+                           np.ascontiguousarray(world), only, sci.WEIGHTS)
 
     def update(self, base: Snapshot, keys: Sequence[int],
                poses: Sequence[tuple[float, float, float]], covariances: np.ndarray) -> Snapshot:
@@ -327,8 +367,7 @@ class IncrementalMap:
         fusion.ind[affected] = Fusion.prior(1, self.p).ind[0]
         fusion.observed[affected] = False
         if affected.any():
-            for key, pose, cov in zip(keys, poses, covariances, strict=True):
-                fusion.add(self.footprint(key, pose), pose[2], cov, only=affected)
+            self._fuse(fusion, keys, poses, covariances, affected)
         return self._snapshot(keys, poses, covariances, fusion, base, affected)
 
     def _snapshot(self, keys: Sequence[int], poses: Sequence[tuple[float, float, float]],

@@ -1,15 +1,45 @@
-"""Builds the planner of a run: its strategy by name, the map bounds from the mission's world."""
+"""Builds the planner of a run: its strategy by name, the map bounds from the mission's world;
+for `em`, its parameters from the SLAM's keyframe rule and noise, the sonar and the mapper."""
 
 from __future__ import annotations
 
+import math
+
+import numpy as np
+
+from vmnav.services.mapper.service import params_of
 from vmnav.services.planner.core import Planner
+from vmnav.services.planner.em import EmParams
 from vmnav.services.planner.strategies import make_strategy
+from vmnav.shared.config import VmnavConfig
 from vmnav.shared.wiring import RunContext
 from vmnav.shared.world import load_world
 
 
+def em_params(config: VmnavConfig) -> EmParams:
+    slam, sonar, em, pc = config.slam, config.sim.sonar, config.em, config.planner
+    icp = np.diag(np.square(slam.icp_sigmas))
+    return EmParams(
+        alpha_per_m=pc.alpha_per_m, step_m=pc.utility_step_m,
+        keyframe_distance_m=slam.keyframe_distance_m,
+        keyframe_angle_rad=math.radians(slam.keyframe_angle_deg),
+        odometry_cov=np.diag(np.square(slam.odometry_sigmas)), icp_cov=icp,
+        # the SLAM's loop noise is this floor plus the match's own covariance, which only ICP
+        # on real scans gives
+        loop_cov=icp, heading_sigma_rad=slam.heading_sigma_rad,
+        loop_search_radius_m=slam.loop_search_radius_m,
+        loop_min_separation=slam.loop_min_separation,
+        loop_max_heading_rad=math.radians(slam.loop_max_heading_deg),
+        range_m=sonar.range_max_m, aperture_min_rad=math.radians(sonar.aperture_min_deg),
+        aperture_max_rad=math.radians(sonar.aperture_max_deg), p_detect=em.p_detect,
+        min_points=em.min_points, point_voxel_m=em.point_voxel_m,
+        occupied_percent=pc.occupied_percent, marginal_tolerance=em.marginal_tolerance,
+        vmap=params_of(config))
+
+
 def make(name: str, ctx: RunContext) -> Planner:
     cfg = ctx.config.planner
-    strategy = make_strategy(cfg.strategy, cfg.alpha_per_m, cfg.utility_step_m)
+    em = em_params(ctx.config) if cfg.strategy == "em" else None
+    strategy = make_strategy(cfg.strategy, cfg.alpha_per_m, cfg.utility_step_m, em)
     world = load_world(ctx.config.mission.world)
     return Planner(name, cfg, strategy, world.bounds_m, ctx.seed)

@@ -1,0 +1,408 @@
+"""The EM baseline (the paper's Sec. V comparison, after Wang & Englot's EM exploration and the
+Bruce exploration planner): full belief propagation along every candidate path.
+
+For a candidate path:
+  1. keyframes along it, by the SLAM's own rule (every `keyframe_distance_m` of travel or
+     `keyframe_angle_deg` of turn from the previous keyframe, starting at the graph's last one);
+  2. the factors the SLAM would add: odometry between consecutive keyframes with its odometry
+     noise; a sequential ICP factor with ICP noise where at least min_points / p_detect map
+     points lie within the sonar's range and aperture; and a loop closure to the old keyframe
+     (prior or mission, within the SLAM's loop search radius, heading gate and minimum
+     separation) that sees the most of those points, when it sees at least as many. Its
+     measurement is the predicted relative pose itself, its noise the SLAM's loop noise floor
+     scaled by 1 / p_detect (sigmas by sqrt(1 / p_detect)). An absolute heading factor per
+     keyframe, when the SLAM has one (`slam.heading_sigma_rad`);
+  3. the marginal of every keyframe, past and predicted: gtsam.Marginals of the current graph
+     (rebuilt from `slam/graph` by the SLAM's own `rebuild`) with the predicted factors added,
+     linearised at the current estimate and the predicted poses (zero residuals: nothing moves);
+  4. the virtual map from all those beliefs with the mapper's builder, incrementally: only the
+     cells observed by keyframes whose marginal changed noticeably, and by the new ones;
+  5. U_EM = - sum over the map's cells of log det Sigma_v' - alpha * length.
+
+The map points are the occupancy map's obstacle cells, down-sampled to `point_voxel_m` (Bruce
+counts its SLAM map points, down-sampled alike). Loops are forecast by counting points, never by
+running ICP.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+from dataclasses import dataclass
+from typing import Any
+
+import gtsam
+import numpy as np
+from scipy import linalg, sparse
+from scipy.sparse.linalg import splu
+from scipy.spatial import cKDTree
+
+from vmnav.services.mapper.builder import Grid, IncrementalMap, Snapshot, VirtualMapParams
+from vmnav.services.planner.strategies import Beliefs, Scored
+from vmnav.services.planner.utility import Terms, path_length
+from vmnav.services.slam.backend import X, rebuild, to_factor
+from vmnav.shared import topics
+from vmnav.shared.messages import Factor, OccupancyGrid, PoseGraph
+
+
+@dataclass(frozen=True)
+class EmParams:
+    """Everything EM needs, passed explicitly (the factory reads it from the config)."""
+
+    alpha_per_m: float
+    step_m: float  # the path is walked this finely to place keyframes
+    keyframe_distance_m: float
+    keyframe_angle_rad: float
+    odometry_cov: np.ndarray  # 3x3
+    icp_cov: np.ndarray  # 3x3, the ICP noise
+    loop_cov: np.ndarray  # 3x3, the loop noise before the 1 / p_detect inflation
+    heading_sigma_rad: float  # 0: no absolute heading factor
+    loop_search_radius_m: float
+    loop_min_separation: int
+    loop_max_heading_rad: float
+    range_m: float
+    aperture_min_rad: float
+    aperture_max_rad: float
+    p_detect: float
+    min_points: int
+    point_voxel_m: float
+    occupied_percent: int  # an occupancy cell this likely occupied is a map point
+    marginal_tolerance: float  # |change of log det| of a marginal that counts as a change
+    vmap: VirtualMapParams
+
+    @property
+    def min_visible(self) -> float:
+        return self.min_points / self.p_detect
+
+
+# -- 1. keyframes along a path
+
+
+def _wrap(a: np.ndarray | float) -> np.ndarray:
+    return np.arctan2(np.sin(a), np.cos(a))
+
+
+def predict_keyframes(path: np.ndarray, last: tuple[float, float, float], distance_m: float,
+                      angle_rad: float, step_m: float) -> np.ndarray:
+    """Keyframe poses (P, 3) along `path` (heading: the direction of travel) by the SLAM's rule,
+    the first measured from the last keyframe `last`; the path's end is always one."""
+    from vmnav.services.planner.utility import samples_of
+
+    path = np.asarray(path, dtype=float).reshape(-1, 2)
+    if len(path) < 2:
+        return np.zeros((0, 3))
+    pts, _ = samples_of([path], step_m)
+    pts = pts[: len(pts) - len(path)]  # the samples along the path (its vertices follow them)
+    pts = np.vstack([pts, path[-1]])
+    seg = np.diff(pts, axis=0)
+    moving = np.hypot(*seg.T) > 1e-9
+    pts, seg = pts[1:][moving], seg[moving]
+    heading = np.arctan2(seg[:, 1], seg[:, 0])
+    out: list[tuple[float, float, float]] = []
+    ref = last
+    for (x, y), th in zip(pts, heading, strict=True):
+        if (math.hypot(x - ref[0], y - ref[1]) >= distance_m
+                or abs(float(_wrap(th - ref[2]))) >= angle_rad):
+            ref = (float(x), float(y), float(th))
+            out.append(ref)
+    if len(pts) and (not out or out[-1][:2] != (float(pts[-1, 0]), float(pts[-1, 1]))):
+        out.append((float(pts[-1, 0]), float(pts[-1, 1]), float(heading[-1])))
+    return np.array(out, dtype=float).reshape(-1, 3)
+
+
+# -- 2. the factors the SLAM would add
+
+
+@dataclass(frozen=True)
+class MapPoints:
+    xy: np.ndarray  # (N, 2)
+    tree: cKDTree
+
+    @classmethod
+    def of(cls, occupancy: OccupancyGrid, occupied_percent: int, voxel_m: float) -> MapPoints:
+        grid = np.asarray(occupancy.occupancy)
+        i, j = np.nonzero(grid >= occupied_percent)
+        res = float(occupancy.resolution_m)
+        xy = np.asarray(occupancy.origin_xy) + (np.column_stack([j, i]) + 0.5) * res
+        if len(xy):
+            cells = np.unique(np.floor(xy / voxel_m).astype(np.int64), axis=0)
+            xy = (cells + 0.5) * voxel_m
+        xy = xy.reshape(-1, 2)
+        return cls(xy, cKDTree(xy))
+
+
+def in_view(points: np.ndarray, pose: Sequence[float], p: EmParams) -> np.ndarray:
+    """Mask of the points within the sonar's range and aperture from `pose`."""
+    d = points - np.asarray(pose[:2])
+    r = np.hypot(d[:, 0], d[:, 1])
+    bearing = _wrap(np.arctan2(d[:, 1], d[:, 0]) - pose[2])
+    return (r <= p.range_m) & (bearing >= p.aperture_min_rad) & (bearing <= p.aperture_max_rad)
+
+
+def visible(points: MapPoints, pose: Sequence[float], p: EmParams) -> np.ndarray:
+    """Indices of the map points a keyframe at `pose` sees (range and aperture)."""
+    near = np.asarray(points.tree.query_ball_point(np.asarray(pose[:2]), p.range_m),
+                      dtype=np.int64)
+    if len(near) == 0:
+        return near
+    return np.sort(near[in_view(points.xy[near], pose, p)])
+
+
+def _cov9(c: np.ndarray) -> tuple[float, ...]:
+    return tuple(float(v) for v in np.asarray(c).reshape(9))
+
+
+def _between(a: Sequence[float], b: Sequence[float]) -> tuple[float, float, float]:
+    r = gtsam.Pose2(*a).between(gtsam.Pose2(*b))
+    return (r.x(), r.y(), r.theta())
+
+
+@dataclass(frozen=True)
+class Prediction:
+    keys: tuple[int, ...]  # of the predicted keyframes, after the graph's last
+    poses: np.ndarray  # (P, 3)
+    factors: tuple[Factor, ...]
+    visible: tuple[int, ...]  # map points each predicted keyframe sees
+
+    @property
+    def loops(self) -> list[tuple[int, int]]:
+        return [f.keys for f in self.factors if f.kind == "loop"]  # type: ignore[misc]
+
+    @property
+    def icp(self) -> list[tuple[int, int]]:
+        return [f.keys for f in self.factors if f.kind == "icp"]  # type: ignore[misc]
+
+
+def predict_factors(graph: PoseGraph, poses: np.ndarray, points: MapPoints,
+                    p: EmParams) -> Prediction:
+    """The factors the SLAM would add for keyframes at `poses` after the graph's last one."""
+    keys_old = np.asarray(graph.keys, dtype=np.int64)
+    old = np.asarray(graph.poses, dtype=float).reshape(-1, 3)
+    last_key, prev = int(keys_old[-1]), tuple(old[-1])
+    old_tree = cKDTree(old[:, :2]) if len(old) else None
+    odo9, icp9 = _cov9(p.odometry_cov), _cov9(p.icp_cov)
+    loop9 = _cov9(p.loop_cov / p.p_detect)
+    factors: list[Factor] = []
+    counts: list[int] = []
+    keys: list[int] = []
+    for n, pose in enumerate(poses):
+        key = last_key + 1 + n
+        keys.append(key)
+        pose = tuple(float(v) for v in pose)
+        z = _between(prev, pose)
+        factors.append(Factor(kind="odometry", keys=(key - 1, key), measurement=z,
+                              covariance=odo9))
+        if p.heading_sigma_rad > 0:
+            big = 1e6
+            factors.append(Factor(kind="prior", keys=(key,), measurement=pose, covariance=_cov9(
+                np.diag([big, big, p.heading_sigma_rad**2]))))
+        seen = visible(points, pose, p)
+        counts.append(len(seen))
+        if len(seen) >= p.min_visible:
+            factors.append(Factor(kind="icp", keys=(key - 1, key), measurement=z,
+                                  covariance=icp9))
+            j = _loop_target(seen, pose, key, keys_old, old, old_tree, points, p)
+            if j is not None:
+                factors.append(Factor(kind="loop", keys=(int(keys_old[j]), key),
+                                      measurement=_between(old[j], pose), covariance=loop9))
+        prev = pose
+    return Prediction(tuple(keys), np.asarray(poses, dtype=float).reshape(-1, 3),
+                      tuple(factors), tuple(counts))
+
+
+def _loop_target(seen: np.ndarray, pose: tuple[float, float, float], key: int,
+                 keys_old: np.ndarray, old: np.ndarray, old_tree: cKDTree | None,
+                 points: MapPoints, p: EmParams) -> int | None:
+    """Index (into the graph) of the old keyframe that sees the most of the points `seen` (of
+    equals, the nearest), when it sees at least min_points / p_detect of them. Candidates as
+    the SLAM takes them: within its search radius, similar heading, its minimum separation
+    back."""
+    if old_tree is None:
+        return None
+    near = np.sort(np.asarray(old_tree.query_ball_point(pose[:2], p.loop_search_radius_m),
+                              dtype=np.int64))
+    near = near[(keys_old[near] <= key - p.loop_min_separation)
+                & (np.abs(_wrap(old[near, 2] - pose[2])) <= p.loop_max_heading_rad)]
+    best, best_rank = None, (0, 0.0)
+    xy = points.xy[seen]
+    for j in near:
+        # the most points; of equals, the nearest (then the oldest)
+        rank = (int(in_view(xy, old[j], p).sum()), -math.dist(old[j, :2], pose[:2]))
+        if rank > best_rank:
+            best, best_rank = int(j), rank
+    return best if best is not None and best_rank[0] >= p.min_visible else None
+
+
+# -- 3. propagation
+
+
+class Propagator:
+    """Marginals of every keyframe once predicted factors join the current graph, without
+    solving the whole graph again (the low-rank covariance update of Ila et al., as Bruce's EM
+    does it). Per graph, once: the marginals Sigma_i (gtsam.Marginals) and a sparse LU of the
+    information matrix. Per candidate, with O the old keyframes the predicted factors touch and
+    P the predicted keyframes, A the predicted factors' information over (O, P):
+
+        dL  = A_OO - A_OP A_PP^-1 A_PO                 (P marginalised out of the new factors)
+        S   = Sigma[:, O]                              (columns from the LU)
+        Sigma'_i  = Sigma_i - S_i (I + dL S_OO)^-1 dL S_i^T        (every old keyframe)
+        Sigma'_P  = A_PP^-1 + G Sigma'_OO G^T,  G = A_PP^-1 A_PO   (the predicted ones)
+
+    which equals gtsam.Marginals of the combined graph (tests/test_em.py holds it to that)."""
+
+    def __init__(self, message: PoseGraph) -> None:
+        self.message = message
+        self.graph, self.values = rebuild(message)
+        self.keys = list(message.keys)
+        self.index = {k: i for i, k in enumerate(self.keys)}
+        marginals = gtsam.Marginals(self.graph, self.values)
+        self.sigma = np.array([marginals.marginalCovariance(X(k)) for k in self.keys])
+        self._lu: Any = None
+
+    def _columns(self, rows: np.ndarray) -> np.ndarray:
+        """Columns `rows` of the covariance (the inverse information matrix), (3K, len)."""
+        if self._lu is None:
+            # sparseJacobian_ numbers the variables by sorted key: X(k) sorts as k does
+            order = np.argsort(np.asarray(self.keys))
+            position = np.empty(len(order), dtype=np.int64)
+            position[order] = np.arange(len(order))
+            i, j, v = self.graph.linearize(self.values).sparseJacobian_()
+            n = 3 * len(self.keys)
+            j = j.astype(np.int64) - 1
+            keep = j < n
+            col = 3 * position[j[keep] // 3] + j[keep] % 3
+            J = sparse.csc_matrix((v[keep], (i[keep].astype(np.int64) - 1, col)))
+            self._lu = splu((J.T @ J).tocsc())
+        e = np.zeros((3 * len(self.keys), len(rows)))
+        e[rows, np.arange(len(rows))] = 1.0
+        return self._lu.solve(e)
+
+    def marginals(self, prediction: Prediction | None = None) -> np.ndarray:
+        """Body-frame 3x3 marginals (K + P, 3, 3), the graph's keyframes then the predicted."""
+        if prediction is None or not prediction.keys:
+            return self.sigma
+        predicted = set(prediction.keys)
+        old = sorted({k for f in prediction.factors for k in f.keys if k not in predicted},
+                     key=self.index.__getitem__)
+        graph, values = gtsam.NonlinearFactorGraph(), gtsam.Values()
+        ordering = gtsam.Ordering()
+        for k in old:
+            values.insert(X(k), self.values.atPose2(X(k)))
+            ordering.push_back(X(k))
+        for k, pose in zip(prediction.keys, prediction.poses, strict=True):
+            values.insert(X(k), gtsam.Pose2(*pose))
+            ordering.push_back(X(k))
+        for f in prediction.factors:
+            graph.add(to_factor(f))
+        A = graph.linearize(values).hessian(ordering)[0]
+        no = 3 * len(old)
+        A_oo, A_op, A_pp = A[:no, :no], A[:no, no:], A[no:, no:]
+        # A_PP is block tridiagonal (a chain; loops and heading factors add to its diagonal)
+        band = 5
+        n = len(A_pp)
+        ab = np.zeros((band + 1, n))
+        for d in range(band + 1):
+            ab[band - d, d:] = np.diagonal(A_pp, d)
+        both = linalg.solveh_banded(ab, np.hstack([A_op.T, np.eye(n)]), check_finite=False)
+        G, A_pp_inv = both[:, :no], both[:, no:]  # A_PP^-1 A_PO, A_PP^-1
+        dL = A_oo - A_op @ G
+        rows = (3 * np.array([self.index[k] for k in old])[:, None] + np.arange(3)).reshape(-1)
+        S = self._columns(rows)
+        S_oo = S[rows]
+        M = np.linalg.solve(np.eye(no) + dL @ S_oo, dL)
+        blocks = S.reshape(len(self.keys), 3, no)
+        past = self.sigma - np.einsum("kan,nm,kbm->kab", blocks, M, blocks)
+        sigma_oo = S_oo - S_oo @ M @ S_oo
+        P = len(prediction.keys)
+        Gb = G.reshape(P, 3, no)
+        future = (np.einsum("kakb->kab", A_pp_inv.reshape(P, 3, P, 3))
+                  + np.einsum("kan,nm,kbm->kab", Gb, sigma_oo, Gb))
+        return np.concatenate([past, future])
+
+
+# -- 4 and 5. the virtual map and the utility
+
+
+@dataclass(frozen=True)
+class Evaluation:
+    prediction: Prediction
+    covariances: np.ndarray  # (K + P, 3, 3) body frame
+    snapshot: Snapshot
+    terms: Terms
+    utility: float
+
+    @property
+    def final_covariance(self) -> np.ndarray:
+        return self.covariances[-1]
+
+
+class EmStrategy:
+    """`em`: scores each candidate by propagating the SLAM's belief along it. Keeps, between
+    calls, what depends only on its inputs: the GTSAM graph of the latest `slam/graph`, the map
+    points and grid of the latest occupancy map, and the current beliefs' virtual map (updated
+    incrementally from the previous one), so every result is a function of the inputs."""
+
+    name = "em"
+    requires = (topics.SLAM_GRAPH,)
+    uses_revisits = True
+
+    def __init__(self, params: EmParams) -> None:
+        self.p = params
+        self._graph: Propagator | None = None
+        self._occupancy: OccupancyGrid | None = None
+        self._points: MapPoints | None = None
+        self._map: IncrementalMap | None = None
+        self._base: Snapshot | None = None
+
+    # -- inputs, kept while they stay the same
+
+    def _prepare(self, beliefs: Beliefs) -> tuple[Propagator, Snapshot]:
+        assert beliefs.graph is not None and beliefs.occupancy is not None
+        p = self.p
+        if self._graph is None or self._graph.message is not beliefs.graph:
+            self._graph = Propagator(beliefs.graph)
+        if self._occupancy is not beliefs.occupancy:
+            self._occupancy = beliefs.occupancy
+            self._points = MapPoints.of(beliefs.occupancy, p.occupied_percent, p.point_voxel_m)
+            grid = Grid.of(beliefs.occupancy, p.vmap)
+            if self._map is None or not self._map.regrid(grid):
+                self._map, self._base = IncrementalMap(grid, p.vmap, p.marginal_tolerance), None
+        assert self._map is not None
+        g, covs = self._graph.message, self._graph.sigma
+        keep = set(zip(g.keys, map(tuple, g.poses), strict=True))
+        if self._base is not None:
+            keep |= set(zip(self._base.keys, self._base.poses, strict=True))
+        self._map.forget(keep)
+        if self._base is None:
+            self._base = self._map.build(g.keys, g.poses, covs)
+        else:
+            self._base = self._map.update(self._base, g.keys, g.poses, covs)
+        return self._graph, self._base
+
+    def evaluate(self, path: np.ndarray, beliefs: Beliefs) -> Evaluation:
+        base_graph, base = self._prepare(beliefs)
+        return self._evaluate(path, base_graph, base)
+
+    def _evaluate(self, path: np.ndarray, base_graph: Propagator, base: Snapshot) -> Evaluation:
+        p = self.p
+        g = base_graph.message
+        assert self._points is not None and self._map is not None
+        poses = predict_keyframes(path, tuple(g.poses[-1]), p.keyframe_distance_m,
+                                  p.keyframe_angle_rad, p.step_m)
+        prediction = predict_factors(g, poses, self._points, p)
+        covs = base_graph.marginals(prediction)
+        keys = tuple(g.keys) + prediction.keys
+        all_poses = tuple(g.poses) + tuple(tuple(q) for q in prediction.poses)
+        snap = self._map.update(base, keys, all_poses, covs)
+        changed = int(np.count_nonzero(snap.logdet != base.logdet))
+        terms = Terms(float(snap.logdet.sum()), path_length(path), changed)
+        return Evaluation(prediction, covs, snap, terms,
+                          -terms.uncertainty - p.alpha_per_m * terms.length_m)
+
+    def score(self, paths: Sequence[np.ndarray], beliefs: Beliefs) -> list[Scored]:
+        base_graph, base = self._prepare(beliefs)
+        out = []
+        for path in paths:
+            e = self._evaluate(path, base_graph, base)
+            out.append(Scored(e.terms, e.utility))
+        return out
