@@ -329,9 +329,10 @@ def bench_slam(world: str, laps: int, console: Console) -> dict[str, Any]:
 
 def bench_planner(worlds: list[str], positions: int, console: Console) -> dict[str, Any]:
     """Per replan, on one core: the wall time of the utility evaluation of all candidates (the
-    paper's Table I measure) and of the replan's A* searches, for VM and SD, replanning from
-    `positions` points along each world's exploration route to each of its three goals, on the
-    world's prior (its occupancy map and virtual map)."""
+    paper's Table I measure) and of the replan's A* searches, for EM, VM (and vm-rel) and SD,
+    replanning from `positions` points along each world's exploration route to each of its
+    three goals, on the world's prior (its occupancy map and virtual map; for EM its graph,
+    with the vehicle as a new keyframe tied by odometry to the prior keyframe nearest it)."""
     import numpy as np
     from threadpoolctl import threadpool_limits
 
@@ -339,6 +340,7 @@ def bench_planner(worlds: list[str], positions: int, console: Console) -> dict[s
     from vmnav.services.mapper.service import params_of
     from vmnav.services.planner.actions import point_along
     from vmnav.services.planner.core import Planner
+    from vmnav.services.planner.service import em_params
     from vmnav.services.planner.strategies import make_strategy
     from vmnav.shared import topics
     from vmnav.shared.bus import Envelope
@@ -349,29 +351,32 @@ def bench_planner(worlds: list[str], positions: int, console: Console) -> dict[s
     cfg = load_config()
     pc = cfg.planner
     results: dict[str, Any] = {"positions": positions}
-    table = Table("world", "planner", "replans", "candidates (median)",
-                  "utility ms median", "utility ms p90", "per candidate ms", "A* ms median",
-                  title="vmnav bench planner (one core)")
+    table = Table("world", "planner", "replans", "cands", "utility ms median", "p90",
+                  "CPU ms median", "p90", "per cand ms", "A* ms",
+                  title="vmnav bench planner (one core; wall and the planner thread's CPU time)")
     for world_name in worlds:
         world = load_world(world_name)
         prior = load_prior(prior_of(world_name, console))
         vmap = build(prior.graph, prior.occupancy, params_of(cfg), 0)
         route = np.array(world.explore, dtype=float)
         length = float(np.hypot(*np.diff(route, axis=0).T).sum())
-        starts = [point_along(route, s)[0] for s in np.linspace(0, length, positions + 2)[1:-1]]
+        starts = [point_along(route, s)[:2]
+                  for s in np.linspace(0, length, positions + 2)[1:-1]]
+        graphs = [_graph_with_vehicle(prior.graph, p, heading, cfg) for p, heading in starts]
         results[world.name] = {}
-        for strategy in ("vm", "sd"):
-            planner = Planner("planner", pc, make_strategy(strategy, pc.alpha_per_m,
-                                                           pc.utility_step_m),
-                              world.bounds_m, 0)
-            utility, astar, ncand = [], [], []
+        for strategy in ("em", "vm", "vm-rel", "sd"):
+            planner = Planner("planner", pc, make_strategy(
+                strategy, pc.alpha_per_m, pc.utility_step_m,
+                em_params(cfg) if strategy == "em" else None), world.bounds_m, 0)
+            utility, cpu, astar, ncand = [], [], [], []
             with threadpool_limits(1):
                 for g in (1, 2, 3):
                     gx, gy = world.goal(g)
-                    for k, p in enumerate(starts):
+                    for k, ((p, heading), pg) in enumerate(zip(starts, graphs, strict=True)):
                         inbox = [Envelope.wrap(topics.SLAM_POSE, 0, PoseEstimate(
-                            x_m=float(p[0]), y_m=float(p[1]), yaw_rad=0.0,
-                            covariance=(0.01, 0, 0, 0, 0.01, 0, 0, 0, 0.001)))]
+                            x_m=float(p[0]), y_m=float(p[1]), yaw_rad=float(heading),
+                            covariance=(0.01, 0, 0, 0, 0.01, 0, 0, 0, 0.001))),
+                            Envelope.wrap(topics.SLAM_GRAPH, 0, pg)]
                         if planner.goal is None:
                             inbox += [Envelope.wrap(topics.GOAL, 0, Goal(
                                 x_m=gx, y_m=gy, tolerance_m=world.goal_tolerance_m)),
@@ -379,12 +384,14 @@ def bench_planner(worlds: list[str], positions: int, console: Console) -> dict[s
                                 Envelope.wrap(topics.VIRTUAL_MAP, 0, vmap)]
                         planner.goal = Goal(x_m=gx, y_m=gy, tolerance_m=world.goal_tolerance_m)
                         planner.current, planner.finished, planner.visited = None, False, []
-                        outs = planner.step(k, inbox)
+                        outs = planner.step(k, [e for e in inbox if e.topic in planner.inputs])
                         for e in outs:
                             if e.topic == topics.timing("planner"):
                                 m = e.decode()
                                 if m.name == "utility":
                                     utility.append(m.wall_s * 1e3)
+                                elif m.name == "utility_cpu":
+                                    cpu.append(m.wall_s * 1e3)
                                 elif m.name == "astar":
                                     astar.append(m.wall_s * 1e3)
                             elif e.topic == topics.CANDIDATES:
@@ -398,10 +405,36 @@ def bench_planner(worlds: list[str], positions: int, console: Console) -> dict[s
                    "utility_ms_median": float(np.median(u)),
                    "utility_ms_p90": float(np.percentile(u, 90)),
                    "utility_ms_per_candidate": per,
+                   "utility_cpu_ms_median": float(np.median(cpu)),
+                   "utility_cpu_ms_p90": float(np.percentile(cpu, 90)),
                    "astar_ms_median": float(np.median(astar))}
             results[world.name][strategy] = row
             table.add_row(world.name, strategy, str(len(u)), f"{row['candidates_median']:.0f}",
                           f"{row['utility_ms_median']:.3f}", f"{row['utility_ms_p90']:.3f}",
-                          f"{per:.3f}", f"{row['astar_ms_median']:.2f}")
+                          f"{row['utility_cpu_ms_median']:.3f}",
+                          f"{row['utility_cpu_ms_p90']:.3f}", f"{per:.3f}",
+                          f"{row['astar_ms_median']:.2f}")
     Console().print(table)
     return results
+
+
+def _graph_with_vehicle(graph: Any, xy: Any, heading: float, cfg: Any) -> Any:
+    """`graph` with one keyframe more at the vehicle's position, tied by an odometry factor (the
+    SLAM's noise) to the keyframe nearest it, as the SLAM's latest keyframe would be."""
+    import gtsam
+    import numpy as np
+
+    from vmnav.shared.messages import Factor
+
+    poses = np.asarray(graph.poses, dtype=float)
+    j = int(np.argmin(np.hypot(*(poses[:, :2] - np.asarray(xy)).T)))
+    pose = (float(xy[0]), float(xy[1]), float(heading))
+    z = gtsam.Pose2(*poses[j]).between(gtsam.Pose2(*pose))
+    key = max(graph.keys) + 1
+    odo = tuple(np.diag(np.square(cfg.slam.odometry_sigmas)).reshape(-1))
+    factor = Factor(kind="odometry", keys=(graph.keys[j], key),
+                    measurement=(z.x(), z.y(), z.theta()), covariance=odo)
+    return graph.model_copy(update={
+        "keys": (*graph.keys, key), "stamps_ns": (*graph.stamps_ns, graph.stamps_ns[-1]),
+        "poses": (*graph.poses, pose), "covariances": (*graph.covariances, graph.covariances[j]),
+        "factors": (*graph.factors, factor)})

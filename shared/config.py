@@ -364,6 +364,10 @@ class EmConfig(_Section):
                             "least min_points / p_detect of them")
     point_voxel_m: float = Field(0.5, gt=0, description="Bruce: the map points (here the "
                                  "occupancy map's obstacle cells) down-sampled to this")
+    cells: str = Field("all", pattern="^(all|non-free)$", description="the virtual-map cells "
+                       "U_EM sums log det over: all (Wang & Englot's virtual landmarks: every "
+                       "cell; seeing open water again counts too) or non-free (occupied or "
+                       "unknown, as Bruce's code sums)")
     marginal_tolerance: float = Field(0.01, ge=0, description="a keyframe's marginal counts as "
                                       "changed (and the virtual-map cells it observes are fused "
                                       "again) when its log det moves by more than this")

@@ -187,6 +187,13 @@ def test_em_prefers_the_revisit_and_predicts_a_lower_final_uncertainty(params):
     for e, path in ((open_water, OPEN_WATER), (revisit, REVISIT)):
         length = float(np.hypot(*np.diff(path, axis=0).T).sum())
         assert e.utility == pytest.approx(-e.snapshot.logdet.sum() - 3.0 * length)
+    # or, as Bruce's code sums, over the cells not known to be free water only (here: the wall
+    # the prior saw well already, so the revisit gains too little for its 34 m)
+    counted = builder.Grid.of(occ, params.vmap).classes.reshape(-1) != builder.FREE
+    assert 0 < counted.sum() < counted.size
+    bruce = EmStrategy(dataclasses.replace(params, cells="non-free"))
+    e = bruce.evaluate(REVISIT, beliefs)
+    assert e.utility == pytest.approx(-e.snapshot.logdet[counted].sum() - 3.0 * e.terms.length_m)
 
 
 def test_incremental_map_equals_a_full_rebuild(params):

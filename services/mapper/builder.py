@@ -94,8 +94,11 @@ def observed_cells(pose: tuple[float, float, float], classes: np.ndarray,
     blocked = np.cumsum(occupied, axis=1) - occupied > 0
     seen = inside & ~blocked
     cells = flat[seen]
-    _, first = np.unique(cells, return_index=True)
-    return cells[np.sort(first)]
+    # each cell once, where it first appears (np.unique sorts, several times slower here)
+    order = np.arange(len(cells))
+    first = np.full(rows * cols, len(cells))
+    np.minimum.at(first, cells, order)
+    return cells[first[cells] == order]
 
 
 def _jacobians(pose: tuple[float, float, float], centers: np.ndarray, p: VirtualMapParams

@@ -71,17 +71,23 @@ class Option:
 
 @dataclass
 class Stopwatch:
-    """Wall times of a replan's parts, summed per name: the only clock the planner reads."""
+    """Wall times of a replan's parts, summed per name: the only clock the planner reads. For
+    the names in `cpu`, also this thread's CPU time (`<name>_cpu`): on a shared machine the
+    wall time of one evaluation says more about the neighbours than about the planner."""
 
+    cpu: tuple[str, ...] = ("utility",)
     totals: dict[str, float] = field(default_factory=dict)
 
     @contextmanager
     def time(self, name: str) -> Iterator[None]:
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.thread_time()
         try:
             yield
         finally:
             self.totals[name] = self.totals.get(name, 0.0) + time.perf_counter() - t0
+            if name in self.cpu:
+                key = f"{name}_cpu"
+                self.totals[key] = self.totals.get(key, 0.0) + time.thread_time() - c0
 
     def envelopes(self, topic: str, t_ns: int) -> list[Envelope]:
         return [Envelope.wrap(topic, t_ns, Timing(name=n, wall_s=s))

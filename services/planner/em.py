@@ -17,7 +17,9 @@ For a candidate path:
      linearised at the current estimate and the predicted poses (zero residuals: nothing moves);
   4. the virtual map from all those beliefs with the mapper's builder, incrementally: only the
      cells observed by keyframes whose marginal changed noticeably, and by the new ones;
-  5. U_EM = - sum over the map's cells of log det Sigma_v' - alpha * length.
+  5. U_EM = - sum over the map's cells of log det Sigma_v' - alpha * length: every cell, as in
+     Wang & Englot's virtual map (`em.cells` = "non-free": only the cells not known to be free
+     water, as Bruce's code sums).
 
 The map points are the occupancy map's obstacle cells, down-sampled to `point_voxel_m` (Bruce
 counts its SLAM map points, down-sampled alike). Loops are forecast by counting points, never by
@@ -37,7 +39,13 @@ from scipy import linalg, sparse
 from scipy.sparse.linalg import splu
 from scipy.spatial import cKDTree
 
-from vmnav.services.mapper.builder import Grid, IncrementalMap, Snapshot, VirtualMapParams
+from vmnav.services.mapper.builder import (
+    FREE,
+    Grid,
+    IncrementalMap,
+    Snapshot,
+    VirtualMapParams,
+)
 from vmnav.services.planner.strategies import Beliefs, Scored
 from vmnav.services.planner.utility import Terms, path_length
 from vmnav.services.slam.backend import X, rebuild, to_factor
@@ -69,6 +77,7 @@ class EmParams:
     occupied_percent: int  # an occupancy cell this likely occupied is a map point
     marginal_tolerance: float  # |change of log det| of a marginal that counts as a change
     vmap: VirtualMapParams
+    cells: str = "all"  # the cells U_EM sums over: "all" or "non-free" (Bruce's code)
 
     @property
     def min_visible(self) -> float:
@@ -394,10 +403,19 @@ class EmStrategy:
         keys = tuple(g.keys) + prediction.keys
         all_poses = tuple(g.poses) + tuple(tuple(q) for q in prediction.poses)
         snap = self._map.update(base, keys, all_poses, covs)
-        changed = int(np.count_nonzero(snap.logdet != base.logdet))
-        terms = Terms(float(snap.logdet.sum()), path_length(path), changed)
+        counted = self._counted()
+        changed = int(np.count_nonzero((snap.logdet != base.logdet) & counted))
+        terms = Terms(float(snap.logdet[counted].sum()), path_length(path), changed)
         return Evaluation(prediction, covs, snap, terms,
                           -terms.uncertainty - p.alpha_per_m * terms.length_m)
+
+    def _counted(self) -> np.ndarray:
+        """The cells U_EM sums over: all, or (Bruce's code) those not known to be free."""
+        assert self._map is not None
+        classes = self._map.grid.classes.reshape(-1)
+        if self.p.cells == "all":
+            return np.ones(classes.shape, dtype=bool)
+        return classes != FREE
 
     def score(self, paths: Sequence[np.ndarray], beliefs: Beliefs) -> list[Scored]:
         base_graph, base = self._prepare(beliefs)

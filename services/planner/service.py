@@ -34,7 +34,7 @@ def em_params(config: VmnavConfig) -> EmParams:
         aperture_max_rad=math.radians(sonar.aperture_max_deg), p_detect=em.p_detect,
         min_points=em.min_points, point_voxel_m=em.point_voxel_m,
         occupied_percent=pc.occupied_percent, marginal_tolerance=em.marginal_tolerance,
-        vmap=params_of(config))
+        vmap=params_of(config), cells=em.cells)
 
 
 def make(name: str, ctx: RunContext) -> Planner:
