@@ -201,7 +201,7 @@ def test_all_candidates_in_one_pass_cross_the_cells_of_each_alone():
     paths = [np.cumsum(rng.uniform(-8, 12, size=(rng.integers(2, 12), 2)), axis=0) + 20
              for _ in range(6)]
     paths += [np.array([[5.0, 5.0]]), np.array([[5.0, 5.0], [5.0, 5.0], [9.0, 9.0]])]
-    pts, pid = samples_of(paths, 0.5)
+    pts, pid, lengths = samples_of(paths, 0.5)
     for k, p in enumerate(paths):
         alone = polyline_samples(p, 0.5)
         # the same points: every sample of the polyline, and its vertices
@@ -212,7 +212,8 @@ def test_all_candidates_in_one_pass_cross_the_cells_of_each_alone():
         ij = ij[(ij[:, 0] >= 0) & (ij[:, 0] < 60) & (ij[:, 1] >= 0) & (ij[:, 1] < 40)]
         cells = np.unique(ij[:, 1] * 60 + ij[:, 0])
         t = cm.terms_of(paths, 0.5)[k]
-        assert t.cells == len(cells)
+        assert t.cells == len(cells) and lengths[k] == pytest.approx(t.length_m)
+        assert t.length_m == pytest.approx(float(np.hypot(*np.diff(p, axis=0).T).sum()))
         assert t.uncertainty == pytest.approx(logdet.reshape(-1)[cells].sum(), rel=1e-12)
 
 

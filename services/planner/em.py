@@ -100,7 +100,7 @@ def predict_keyframes(path: np.ndarray, last: tuple[float, float, float], distan
     path = np.asarray(path, dtype=float).reshape(-1, 2)
     if len(path) < 2:
         return np.zeros((0, 3))
-    pts, _ = samples_of([path], step_m)
+    pts, _, _ = samples_of([path], step_m)
     pts = pts[: len(pts) - len(path)]  # the samples along the path (its vertices follow them)
     pts = np.vstack([pts, path[-1]])
     seg = np.diff(pts, axis=0)

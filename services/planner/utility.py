@@ -36,9 +36,10 @@ def path_length(path: np.ndarray) -> float:
     return float(np.hypot(*np.diff(np.asarray(path, dtype=float), axis=0).T).sum())
 
 
-def samples_of(paths: Sequence[np.ndarray], step_m: float) -> tuple[np.ndarray, np.ndarray]:
+def samples_of(paths: Sequence[np.ndarray], step_m: float
+               ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Points along every polyline, every `step_m` of its arc length, and its vertices: (points
-    (N, 2), index of the path of each point)."""
+    (N, 2), index of the path of each point, length of each path)."""
     verts = [np.asarray(p, dtype=float).reshape(-1, 2) for p in paths]
     counts = np.array([len(v) for v in verts])
     V = np.concatenate(verts) if verts else np.zeros((0, 2))
@@ -63,7 +64,7 @@ def samples_of(paths: Sequence[np.ndarray], step_m: float) -> tuple[np.ndarray, 
     vx, vy = V[:, 0].copy(), V[:, 1].copy()
     x0, y0 = vx[j], vy[j]
     pts = np.column_stack([x0 + f * (vx[nxt] - x0), y0 + f * (vy[nxt] - y0)])
-    return np.vstack([pts, V]), np.concatenate([pid_s, pid_v])
+    return np.vstack([pts, V]), np.concatenate([pid_s, pid_v]), total
 
 
 class CostMap:
@@ -77,16 +78,17 @@ class CostMap:
         self.logdet_min = float(self.logdet.min()) if self.logdet.size else 0.0
 
     def crossed(self, paths: Sequence[np.ndarray], step_m: float
-                ) -> tuple[np.ndarray, np.ndarray]:
-        """(path index, flat cell) of every cell a path crosses, each once per path."""
-        pts, pid = samples_of(paths, step_m)
+                ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """(path index, flat cell) of every cell a path crosses, each once per path, and the
+        length of each path."""
+        pts, pid, lengths = samples_of(paths, step_m)
         ij = np.floor((pts - self.origin) / self.res).astype(np.int64)
         rows, cols = self.shape
         inside = (ij[:, 1] >= 0) & (ij[:, 1] < rows) & (ij[:, 0] >= 0) & (ij[:, 0] < cols)
         n = rows * cols
         key = np.sort(pid[inside] * n + ij[inside, 1] * cols + ij[inside, 0])
         key = key[np.concatenate([[True], key[1:] != key[:-1]])] if len(key) else key
-        return key // n, key % n  # (np.unique hashes integers: ten times slower here)
+        return key // n, key % n, lengths  # (np.unique hashes integers: ten times slower)
 
     def crossed_cells(self, path: np.ndarray, step_m: float) -> np.ndarray:
         return self.crossed([path], step_m)[1]
@@ -94,12 +96,12 @@ class CostMap:
     def terms_of(self, paths: Sequence[np.ndarray], step_m: float,
                  relative: bool = False) -> list[Terms]:
         """The terms of every path; `relative`: each cell's log det minus the map's L_min."""
-        pid, cells = self.crossed(paths, step_m)
+        pid, cells, lengths = self.crossed(paths, step_m)
         cost = self.logdet[cells] - self.logdet_min if relative else self.logdet[cells]
         sums = np.bincount(pid, weights=cost, minlength=len(paths))
         counts = np.bincount(pid, minlength=len(paths))
-        return [Terms(float(u), path_length(p), int(c))
-                for u, p, c in zip(sums, paths, counts, strict=True)]
+        return [Terms(float(u), float(d), int(c))
+                for u, d, c in zip(sums, lengths, counts, strict=True)]
 
     def terms(self, path: np.ndarray, step_m: float) -> Terms:
         return self.terms_of([path], step_m)[0]
