@@ -46,7 +46,12 @@ def test_bench_planner_times_utility_and_astar_per_replan(tmp_path):
                    timeout=600, cwd=tmp_path)
     assert proc.returncode == 0, proc.stderr
     figures = json.loads(proc.stdout.strip().splitlines()[-1])["pool"]
-    assert figures["vm"]["replans"] == figures["sd"]["replans"] == 9  # 3 positions x 3 goals
+    assert set(figures) == {"em", "vm", "vm-rel", "sd"}  # the paper's Table I, and vm-rel
+    assert all(row["replans"] == 9 for row in figures.values())  # 3 positions x 3 goals
     assert figures["sd"]["candidates_median"] == 1 < figures["vm"]["candidates_median"]
+    assert figures["em"]["candidates_median"] == figures["vm"]["candidates_median"]
     for row in figures.values():
         assert row["utility_ms_median"] > 0 and row["astar_ms_median"] >= 0
+        assert row["utility_cpu_ms_median"] > 0
+    # belief propagation costs far more than a look-up in the virtual map
+    assert figures["em"]["utility_cpu_ms_median"] > 10 * figures["vm"]["utility_cpu_ms_median"]
