@@ -12,13 +12,8 @@ import numpy as np
 import pytest
 
 from vmnav.services.mapper import builder, sci
-from vmnav.services.planner.em import (
-    EmStrategy,
-    MapPoints,
-    Propagator,
-    predict_factors,
-    predict_keyframes,
-)
+from vmnav.services.planner.em import EmStrategy, MapPoints, predict_factors, predict_keyframes
+from vmnav.services.planner.propagation import Propagator
 from vmnav.services.planner.service import em_params
 from vmnav.services.planner.strategies import Beliefs, choose
 from vmnav.shared.config import load_config

@@ -246,7 +246,7 @@ class Planner:
         watch = Stopwatch()
         with watch.time("replan"):
             options = self._options(watch)
-            beliefs = Beliefs(self.costmap, self.graph, self.occupancy, self.clearance)
+            beliefs = Beliefs(self.costmap, self.graph, self.occupancy)
             with watch.time("utility"):
                 scored = self.strategy.score([o.path for o in options], beliefs)
         best = choose(scored)

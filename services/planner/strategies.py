@@ -26,7 +26,6 @@ from vmnav.shared.messages import OccupancyGrid, PoseGraph
 
 if TYPE_CHECKING:
     from vmnav.services.planner.em import EmParams
-    from vmnav.services.planner.roadmap import ClearanceMap
 
 
 @dataclass(frozen=True)
@@ -42,7 +41,6 @@ class Beliefs:
     costmap: CostMap | None = None
     graph: PoseGraph | None = None
     occupancy: OccupancyGrid | None = None
-    clearance: ClearanceMap | None = None
 
 
 class Strategy(Protocol):
