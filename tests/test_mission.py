@@ -146,8 +146,8 @@ def test_mission_rejects_bad_priors(prior, tmp_path):
 def test_mission_rejects_bad_goals_and_planners(prior, tmp_path):
     proc = run_cli("mission", POOL, "--goal", "4", "--prior", str(prior))
     assert proc.returncode == 2 and "--goal" in proc.stderr
-    proc = run_cli("mission", POOL, "--planner", "em", "--prior", str(prior))
-    assert proc.returncode == 2 and "not written yet" in proc.stderr
+    proc = run_cli("mission", POOL, "--planner", "ems", "--prior", str(prior))
+    assert proc.returncode == 2 and "choose one of vm, vm-rel, sd, em" in proc.stderr
     walled = tmp_path / "walled.toml"
     walled.write_text((FIXTURES / "pool.toml").read_text().replace(
         "goals = [[70, 10], [70, 35], [10, 35]]", "goals = [[70, 10], [40, 47], [10, 35]]"))
@@ -163,6 +163,8 @@ def test_a_planner_failure_ends_the_mission_with_its_reason(prior, tmp_path):
     result = launch("mission", graph("mission"), cfg, "inproc", path)
     assert result.status.state == "failed" and result.stop_reason == "terminal"
     assert result.status.reason.startswith("planner: the goal (70.0, 10.0) lies inside")
+    (failed,) = [e.decode() for e in iter_envelopes(path) if e.topic == topics.PATH]
+    assert failed.kind == "none" and failed.failure == "goal_occupied"  # typed, in the record
     assert inspect(path).truncated is False  # the recording is finished
 
 
