@@ -40,11 +40,18 @@ def samples_of(paths: Sequence[np.ndarray], step_m: float
                ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Points along every polyline, every `step_m` of its arc length, and its vertices: (points
     (N, 2), index of the path of each point, length of each path)."""
+    x, y, pid, total = _samples_xy(paths, step_m)
+    return np.column_stack([x, y]), pid, total
+
+
+def _samples_xy(paths: Sequence[np.ndarray], step_m: float
+                ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     verts = [np.asarray(p, dtype=float).reshape(-1, 2) for p in paths]
     counts = np.array([len(v) for v in verts])
     V = np.concatenate(verts) if verts else np.zeros((0, 2))
+    vx, vy = V[:, 0].copy(), V[:, 1].copy()
     pid_v = np.repeat(np.arange(len(verts)), counts)
-    seg = np.hypot(*np.diff(V, axis=0).T) if len(V) > 1 else np.zeros(0)
+    seg = np.hypot(np.diff(vx), np.diff(vy))
     seg[pid_v[1:] != pid_v[:-1]] = 0.0  # no segment between two paths
     cum = np.concatenate([[0.0], np.cumsum(seg)])
     first = np.concatenate([[0], np.cumsum(counts)[:-1]])
@@ -56,15 +63,17 @@ def samples_of(paths: Sequence[np.ndarray], step_m: float
     # the segment of each sample: its path's last vertex at or before it, never the last vertex
     offset = np.cumsum(total + 1.0) - (total + 1.0)
     j = np.searchsorted(cum + np.repeat(offset, counts), s + offset[pid_s], side="right") - 1
-    j = np.clip(j, first[pid_s], first[pid_s] + np.maximum(counts[pid_s] - 2, 0))
-    nxt = np.minimum(j + 1, first[pid_s] + counts[pid_s] - 1)
-    dc = cum[nxt] - cum[j]
-    with np.errstate(invalid="ignore", divide="ignore"):
-        f = np.where(dc > 0, (s - cum[j]) / dc, 0.0)
-    vx, vy = V[:, 0].copy(), V[:, 1].copy()
+    lo = first[pid_s]
+    hi = lo + counts[pid_s] - 1
+    j = np.clip(j, lo, np.maximum(hi - 1, lo))
+    nxt = np.minimum(j + 1, hi)
+    c0 = cum[j]
+    dc = cum[nxt] - c0
+    f = np.divide(s - c0, dc, out=np.zeros_like(dc), where=dc > 0)
     x0, y0 = vx[j], vy[j]
-    pts = np.column_stack([x0 + f * (vx[nxt] - x0), y0 + f * (vy[nxt] - y0)])
-    return np.vstack([pts, V]), np.concatenate([pid_s, pid_v]), total
+    x = np.concatenate([x0 + f * (vx[nxt] - x0), vx])
+    y = np.concatenate([y0 + f * (vy[nxt] - y0), vy])
+    return x, y, np.concatenate([pid_s, pid_v]), total
 
 
 class CostMap:
@@ -81,12 +90,13 @@ class CostMap:
                 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """(path index, flat cell) of every cell a path crosses, each once per path, and the
         length of each path."""
-        pts, pid, lengths = samples_of(paths, step_m)
-        ij = np.floor((pts - self.origin) / self.res).astype(np.int64)
+        x, y, pid, lengths = _samples_xy(paths, step_m)
+        col = np.floor((x - self.origin[0]) / self.res).astype(np.int64)
+        row = np.floor((y - self.origin[1]) / self.res).astype(np.int64)
         rows, cols = self.shape
-        inside = (ij[:, 1] >= 0) & (ij[:, 1] < rows) & (ij[:, 0] >= 0) & (ij[:, 0] < cols)
+        inside = (row >= 0) & (row < rows) & (col >= 0) & (col < cols)
         n = rows * cols
-        key = np.sort(pid[inside] * n + ij[inside, 1] * cols + ij[inside, 0])
+        key = np.sort(pid[inside] * n + row[inside] * cols + col[inside])
         key = key[np.concatenate([[True], key[1:] != key[:-1]])] if len(key) else key
         return key // n, key % n, lengths  # (np.unique hashes integers: ten times slower)
 
