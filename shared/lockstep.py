@@ -1,14 +1,19 @@
-"""The lockstep tick loop that both runners share, and the in-process runner.
+"""The lockstep rules that both runners share, and the in-process runner.
 
 One tick at t: the clock master steps, then every other service steps on what the clock master just
-published plus what everybody else published in the previous tick. The loop ends when the mission
-status turns terminal or simulated time reaches its limit; then the flushing services (the
-recorder) step once more, to take what is still in flight.
+published plus what everybody else published in the previous tick. The run ends after the tick
+whose last mission status is terminal, or the tick that reaches the time limit (`ends_after`);
+then the flushing services (the recorder) step once more, to take what is still in flight.
+
+The in-process runner drives the ticks from one loop (`drive`); the Zenoh runner has no such loop:
+each worker applies the same rules to the done messages it receives (shared/zenoh_runner.py).
 """
 
 from __future__ import annotations
 
-from collections.abc import Callable, Sequence
+import gc
+from collections.abc import Callable, Iterator, Sequence
+from contextlib import contextmanager
 from dataclasses import dataclass
 from typing import Protocol
 
@@ -41,6 +46,16 @@ Phases = Sequence[Sequence[str]]
 TickCallback = Callable[[int, MissionStatus | None], None]
 
 
+def ends_after(terminal: bool | None, t_ns: int, max_sim_time_ns: int) -> str | None:
+    """Why the run ends after the tick at `t_ns`, or None when it goes on. `terminal` is whether
+    the last mission status published in that tick is terminal (None: no status that tick)."""
+    if terminal:
+        return "terminal"
+    if t_ns >= max_sim_time_ns:
+        return "time-limit"
+    return None
+
+
 def drive(
     backend: Backend,
     schedule: Schedule,
@@ -55,16 +70,17 @@ def drive(
     try:
         while True:
             t = k * tick_ns
+            terminal = None
             for env in backend.step_tick(schedule.phases, t):
                 if env.topic == topics.STATUS:
                     status = env.decode()
+                    terminal = status.terminal
             k += 1
             if on_tick is not None:
                 on_tick(t, status)
-            if status is not None and status.terminal:
-                reason = "terminal"
-                break
-            if t >= max_sim_time_ns:
+            why = ends_after(terminal, t, max_sim_time_ns)
+            if why is not None:
+                reason = why
                 break
     except KeyboardInterrupt:
         reason = "interrupted"
@@ -86,6 +102,19 @@ def check_outputs(service: Service, t_ns: int, envs: Sequence[Envelope]) -> None
                 f"service {service.name} stamped a {env.topic} message {env.stamp_ns} ns, after "
                 f"the tick {t_ns} ns"
             )
+
+
+@contextmanager
+def frozen_heap() -> Iterator[None]:
+    """Keep what exists now (modules, the services just built, the prior) out of the garbage
+    collector's passes for the duration: a full collection would walk it all, again and again,
+    for nothing that a run frees. Unfrozen afterwards, so that a long-lived caller loses nothing."""
+    gc.collect()
+    gc.freeze()
+    try:
+        yield
+    finally:
+        gc.unfreeze()
 
 
 class InprocBackend:
@@ -129,12 +158,8 @@ def run_inproc(ctx: RunContext, on_tick: TickCallback | None = None) -> RunResul
     schedule = Schedule.of(ctx.services)
     backend = InprocBackend([build(name, ctx) for name in ctx.services])
     try:
-        return drive(
-            backend,
-            schedule,
-            ctx.config.run.tick_ns,
-            round(ctx.config.run.max_sim_time_s * 1e9),
-            on_tick,
-        )
+        with frozen_heap():
+            return drive(backend, schedule, ctx.config.run.tick_ns,
+                         round(ctx.config.run.max_sim_time_s * 1e9), on_tick)
     finally:
         backend.close()

@@ -1,11 +1,24 @@
 """The prior a mission starts from (DESIGN.md, "Runs and recordings"): the last `slam/graph`, every
-keyframe's `slam/scan` and the last `slam/occupancy` of an exploration recording."""
+keyframe's `slam/scan` and the last `slam/occupancy` of an exploration recording.
+
+Finding those means reading the whole recording (a 24-minute exploration is some 250 MB of
+sonar images: tens of seconds), and every process of a mission that needs the prior (the
+launcher, SLAM, the mapper) would read it. So the first read writes a compact copy beside the
+recording, `<name>.prior.npz`: the encoded payloads of just those messages (a few MB, read in
+milliseconds, decoded by the same message types). It holds the recording's size and mtime and
+a format version; when any differs (the exploration was recorded again), it is ignored and
+written afresh. A directory that cannot be written just means reading the recording each time.
+"""
 
 from __future__ import annotations
 
+import os
+import tempfile
 from dataclasses import dataclass
 from functools import lru_cache
 from pathlib import Path
+
+import numpy as np
 
 from vmnav.shared import topics
 from vmnav.shared.analysis import recorded_config
@@ -14,6 +27,7 @@ from vmnav.shared.messages import KeyframeScan, OccupancyGrid, PoseGraph
 from vmnav.shared.recording import iter_envelopes
 
 _WANTED = (topics.SLAM_GRAPH, topics.SLAM_SCAN, topics.SLAM_OCCUPANCY)
+COMPACT_VERSION = 1
 
 
 @dataclass(frozen=True)
@@ -38,13 +52,31 @@ def load_prior(path: Path) -> Prior:
     return _load(path, st.st_mtime_ns, st.st_size)
 
 
+def compact_path(path: Path) -> Path:
+    """Where the compact copy of recording `path`'s prior lives."""
+    return Path(path).with_suffix(".prior.npz")
+
+
 @lru_cache(maxsize=2)
 def _load(path: Path, mtime_ns: int, size: int) -> Prior:
+    stamp = np.array([COMPACT_VERSION, size, mtime_ns], np.int64)
+    payloads = _read_compact(compact_path(path), stamp)
+    if payloads is None:
+        payloads = _read_recording(path)
+        _write_compact(compact_path(path), stamp, payloads)
+    return _decode(path, *payloads)
+
+
+Payloads = tuple[bytes, list[bytes], bytes, str]
+"""The encoded last graph, every scan in recorded order, the last occupancy, and the world."""
+
+
+def _read_recording(path: Path) -> Payloads:
     last: dict[str, bytes] = {}
-    scans: dict[int, bytes] = {}
+    scans: list[bytes] = []
     for env in iter_envelopes(path):
         if env.topic == topics.SLAM_SCAN:
-            scans[len(scans)] = env.payload  # keyed properly once decoded, below
+            scans.append(env.payload)
         elif env.topic in _WANTED:
             last[env.topic] = env.payload
     missing = [t for t in (topics.SLAM_GRAPH, topics.SLAM_OCCUPANCY) if t not in last]
@@ -52,13 +84,51 @@ def _load(path: Path, mtime_ns: int, size: int) -> Prior:
         raise RecordingError(
             f"{path} cannot be a mission's prior: it has no {' or '.join(missing)} (record an "
             "exploration with `vmnav explore ENV` and pass that file)")
-    graph = PoseGraph.decode(last[topics.SLAM_GRAPH])
+    cfg = recorded_config(path)
+    world = cfg.mission.world if cfg else ""
+    return last[topics.SLAM_GRAPH], scans, last[topics.SLAM_OCCUPANCY], world
+
+
+def _read_compact(path: Path, stamp: np.ndarray) -> Payloads | None:
+    """The payloads of a compact prior written for this very recording, else None."""
+    try:
+        with np.load(path, allow_pickle=False) as z:
+            if not np.array_equal(z["stamp"], stamp):
+                return None
+            blob, ends = z["scans"].tobytes(), z["scan_ends"].tolist()
+            scans = [blob[a:b] for a, b in zip([0, *ends[:-1]], ends, strict=True)]
+            return z["graph"].tobytes(), scans, z["occupancy"].tobytes(), str(z["world"])
+    except (OSError, KeyError, ValueError):  # absent, cut short, or of another layout
+        return None
+
+
+def _write_compact(path: Path, stamp: np.ndarray, payloads: Payloads) -> None:
+    graph, scans, occupancy, world = payloads
+    arrays = {"stamp": stamp, "graph": np.frombuffer(graph, np.uint8),
+              "scans": np.frombuffer(b"".join(scans), np.uint8),
+              "scan_ends": np.cumsum([len(s) for s in scans], dtype=np.int64),
+              "occupancy": np.frombuffer(occupancy, np.uint8), "world": np.array(world)}
+    try:  # written whole, then renamed: processes that read it at once see all or nothing
+        fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=path.name, suffix=".tmp")
+        try:
+            with os.fdopen(fd, "wb") as f:
+                np.savez(f, **arrays)
+            os.chmod(tmp, 0o644)  # mkstemp's 0600 would hide it from other users
+            os.replace(tmp, path)
+        except BaseException:
+            os.unlink(tmp)
+            raise
+    except OSError:
+        pass  # a read-only directory: the next process reads the recording again
+
+
+def _decode(path: Path, graph_b: bytes, scans_b: list[bytes], occupancy_b: bytes,
+            world: str) -> Prior:
+    graph = PoseGraph.decode(graph_b)
     # an empty cloud cannot name its keyframe (the key travels with the points): it stays empty
-    decoded = (KeyframeScan.decode(b) for b in scans.values())
+    decoded = (KeyframeScan.decode(b) for b in scans_b)
     by_key = {s.key: s for s in decoded if len(s.points_xy)}
     if list(graph.keys) != list(range(len(graph.keys))):
         raise RecordingError(f"{path}: the prior's keyframe keys are not 0..N-1")
-    cfg = recorded_config(path)
     return Prior(path, graph, {k: by_key[k] for k in graph.keys if k in by_key},
-                 OccupancyGrid.decode(last[topics.SLAM_OCCUPANCY]),
-                 cfg.mission.world if cfg else None)
+                 OccupancyGrid.decode(occupancy_b), world or None)

@@ -82,6 +82,11 @@ def launch(
     if runner not in RUNNERS:
         raise ConfigError(f"unknown runner {runner!r}; choose one of {', '.join(RUNNERS)}")
     run_id = run_id or new_run_id(graph)
+    if config.mission.prior is not None:
+        from vmnav.shared.prior import load_prior
+
+        # a bad prior fails here, once; and its compact copy exists before the services read it
+        load_prior(config.mission.prior)
     ctx = RunContext(run_id, config, services, recording,
                      run_metadata(config, runner, graph, run_id))
     if runner == "inproc":

@@ -7,9 +7,10 @@ subscription matches:
 * `@live/<name>`   liveliness token of each process, declared once its subscribers exist
 * `@ready/<name>`  liveliness token declared once the process has seen every other `@live` token,
                    so every publisher knows every subscriber before the first tick
-* `@ctl/tick`      the barrier: tick time, the services that step, and how many messages each
-                   (publisher, topic) has sent so far
-* `@ctl/done/<name>` a service finished its step: its running counts (or the error it hit)
+* `@ctl/start`     the launcher saw every `@ready` token: tick 0 may begin
+* `@ctl/done/<name>` a service finished a tick: its running counts per topic, and flags (or the
+                   error it hit). These are the barrier: the services clock themselves from
+                   each other's done messages (`_Worker`); the launcher only watches them
 * `@ctl/stop`      the run is over
 
 Data samples carry (stamp, seq, publisher) as their attachment. Callbacks only hand samples to a
@@ -28,8 +29,7 @@ import sys
 import threading
 import time
 import traceback
-from collections import deque
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import Any
 
@@ -44,16 +44,18 @@ from vmnav.shared.bus import (
     close_service,
     decode_batch,
     encode_batch,
+    wants,
 )
 from vmnav.shared.errors import RunError, VmnavError
 from vmnav.shared.lockstep import (
     WATCHED,
-    Phases,
     RunResult,
     TickCallback,
     check_outputs,
-    drive,
+    ends_after,
+    frozen_heap,
 )
+from vmnav.shared.messages import MissionStatus
 from vmnav.shared.wiring import RunContext, Schedule, build, spec
 
 COORDINATOR = "coordinator"
@@ -120,12 +122,39 @@ def _decode_counts(rows: list[list[Any]]) -> Counts:
 
 
 # ---------------------------------------------------------------------------------------------
+# Done messages: the self-clocked barrier
+
+
+def encode_done(name: str, tick: int, counts: dict[str, int], **flags: Any) -> bytes:
+    """`@ctl/done/<name>`: `name` finished tick `tick`; `counts` are its messages sent so far per
+    topic (every declared output, sent or not, so that the first done says what it publishes).
+    Flags: `status` (whether its last mission status this tick is terminal), `end` (the clock
+    master: the run ended before this tick, and why), `flush`, `error`."""
+    return json.dumps({"name": name, "tick": tick, "counts": counts, **flags}).encode()
+
+
+def _done_counts(done: dict[str, Any]) -> Counts:
+    return {(done["name"], t): n for t, n in done["counts"].items()}
+
+
+def _callback(q: queue.SimpleQueue[tuple[str, Any]], kind: str) -> zenoh.handlers.Callback[Any]:
+    """A subscriber callback that only queues the sample, run on Zenoh's own thread: the default
+    (`indirect`) starts one more Python thread per subscriber, and a context switch per sample."""
+    return zenoh.handlers.Callback(lambda s: q.put((kind, s)), indirect=False)
+
+
+def _last_chunk(sample: Any) -> str:
+    return str(sample.key_expr).rsplit("/", 1)[-1]
+
+
+# ---------------------------------------------------------------------------------------------
 # Launcher side
 
 
 class ZenohBackend:
-    """The coordinator's half of the barrier: publishes ticks, gathers done messages, notices
-    services that die."""
+    """The launcher's part: starts the run, then only watches it. The ticks are clocked by the
+    services themselves (see `_Worker`); the launcher follows their done messages to report
+    progress and status, and notices services that fail, die or stall."""
 
     def __init__(
         self,
@@ -137,53 +166,56 @@ class ZenohBackend:
         self.session, self.ctx, self.procs, self.logs = session, ctx, procs, logs
         ns = ctx.run_id
         self.events: queue.SimpleQueue[tuple[str, Any]] = queue.SimpleQueue()
-        self._tick = session.declare_publisher(
-            topics.control_key(ns, "ctl/tick"), congestion_control=_BLOCK, express=True
+        self._start = session.declare_publisher(
+            topics.control_key(ns, "ctl/start"), congestion_control=_BLOCK, express=True
         )
         self._stop = session.declare_publisher(
             topics.control_key(ns, "ctl/stop"), congestion_control=_BLOCK, express=True
         )
+        live = session.liveliness()
         self._keep = [
-            session.declare_subscriber(
-                topics.control_key(ns, "ctl/done/*"), lambda s: self.events.put(("done", s))
-            ),
-            session.liveliness().declare_subscriber(
-                topics.control_key(ns, "live/*"), lambda s: self.events.put(("live", s)),
-                history=True,
-            ),
-            session.liveliness().declare_subscriber(
-                topics.control_key(ns, "ready/*"), lambda s: self.events.put(("ready", s)),
-                history=True,
-            ),
+            session.declare_subscriber(topics.control_key(ns, "ctl/done/*"),
+                                       _callback(self.events, "done")),
+            live.declare_subscriber(topics.control_key(ns, "live/*"),
+                                    _callback(self.events, "live"), history=True),
+            live.declare_subscriber(topics.control_key(ns, "ready/*"),
+                                    _callback(self.events, "ready"), history=True),
         ]
         self._keep += [
-            session.declare_subscriber(
-                topics.key(ns, t), lambda s, t=t: self.events.put(("data", (t, s)))
-            )
+            session.declare_subscriber(topics.key(ns, t),
+                                       _callback(self.events, "data:" + t))
             for t in WATCHED
         ]
-        self._token = session.liveliness().declare_token(topics.control_key(ns, "live/" +
-                                                                           COORDINATOR))
+        self._token = live.declare_token(topics.control_key(ns, "live/" + COORDINATOR))
         self.watch = Inbox(COORDINATOR, WATCHED)
+        self.schedule = Schedule.of(ctx.services)
         self.sinks = {n for n in ctx.services if spec(n).sink}
-        self.tick_no = 0
+        self.dones: dict[tuple[str, int], dict[str, Any]] = {}
+        self.last_tick: dict[str, int] = {}
         self.counts: Counts = {}
         self.live: set[str] = set()
         self.ready: set[str] = set()
         self.t_ns = 0
+        self.deadline = 0.0
 
     # -- events
 
-    def _handle(self, kind: str, item: Any) -> dict[str, Any] | None:
-        if kind == "data":
-            topic, s = item
-            att = s.attachment.to_bytes() if s.attachment is not None else b""
-            for env in decode_batch(topic, s.payload.to_bytes(), att):
+    def _handle(self, kind: str, item: Any) -> None:
+        if kind.startswith("data:"):
+            att = item.attachment.to_bytes() if item.attachment is not None else b""
+            for env in decode_batch(kind[5:], item.payload.to_bytes(), att):
                 self.watch.put(env)
-            return None
+            return
         if kind == "done":
-            return _json_payload(item)
-        name = str(item.key_expr).rsplit("/", 1)[-1]
+            done = _json_payload(item)
+            if done.get("error"):
+                t = done["tick"] * self.ctx.config.run.tick_ns / 1e9
+                raise RunError(f"service {done['name']} failed at t={t:.1f} s: {done['error']}")
+            self.dones[(done["name"], done["tick"])] = done
+            self.last_tick[done["name"]] = done["tick"]
+            self.deadline = time.monotonic() + self.ctx.config.run.stall_timeout_s
+            return
+        name = _last_chunk(item)
         group = self.live if kind == "live" else self.ready
         if item.kind == zenoh.SampleKind.PUT:
             group.add(name)
@@ -191,7 +223,6 @@ class ZenohBackend:
             group.discard(name)
             if kind == "live" and name in self.ctx.services:
                 raise RunError(self._death_message(name))
-        return None
 
     def _death_message(self, name: str) -> str:
         proc = self.procs.get(name)
@@ -216,74 +247,78 @@ class ZenohBackend:
             if proc.poll() is not None:
                 raise RunError(self._death_message(name))
 
-    def _next(self, deadline: float, waiting_for: str) -> tuple[str, Any]:
-        while True:
+    def _behind(self) -> list[str]:
+        """The services a stalled run waits for: those furthest behind (the clock master when
+        everybody else is level with it, since it steps first)."""
+        working = [n for n in self.ctx.services if n not in self.sinks]
+        ticks = {n: self.last_tick.get(n, -1) for n in working}
+        low = min(ticks.values())
+        names = [n for n, k in ticks.items() if k == low]
+        return names if len(names) < len(working) else [self.schedule.phases[0][0]]
+
+    def _wait(self, until: Callable[[], bool], waiting_for: Callable[[], str],
+              stalled: Callable[[], str] | None = None) -> None:
+        """Handle events until `until()`; past the deadline, a run that made no progress stops
+        with a message naming what it waited for."""
+        while not until():
             try:
-                return self.events.get(timeout=POLL_S)
+                self._handle(*self.events.get(timeout=POLL_S))
             except queue.Empty:
                 self._check_procs()
-                if time.monotonic() > deadline:
-                    raise RunError(
+                if time.monotonic() > self.deadline:
+                    raise RunError(stalled() if stalled else (
                         f"run stalled: no progress for {self.ctx.config.run.stall_timeout_s:.0f} "
-                        f"s while waiting for {waiting_for}"
-                    ) from None
+                        f"s while waiting for {waiting_for()}")) from None
 
     def wait_ready(self) -> None:
-        deadline = time.monotonic() + self.ctx.config.run.startup_timeout_s
+        limit = self.ctx.config.run.startup_timeout_s
+        self.deadline = time.monotonic() + limit
         want = set(self.ctx.services)
-        while not want <= self.ready:
-            try:
-                kind, item = self.events.get(timeout=POLL_S)
-            except queue.Empty:
-                self._check_procs()
-                if time.monotonic() > deadline:
-                    missing = ", ".join(sorted(want - self.ready))
-                    raise RunError(
-                        f"services did not come up within "
-                        f"{self.ctx.config.run.startup_timeout_s:.0f} s: {missing}"
-                    ) from None
-                continue
-            self._handle(kind, item)
+        self._wait(lambda: want <= self.ready, str, lambda: (
+            f"services did not come up within {limit:.0f} s: "
+            + ", ".join(sorted(want - self.ready))))
 
-    # -- the barrier
+    # -- watching the self-clocked run
 
-    def step_tick(self, phases: Phases, t_ns: int) -> list[Envelope]:
-        """One tick: a single broadcast carries the counts so far; each later phase starts when
-        it holds the done messages (and so the counts) of the phases before it, without a round
-        trip through the coordinator."""
-        self.t_ns = t_ns
-        self.tick_no += 1  # the flush repeats the last tick's time: ticks are told apart by number
-        tick = {"tick": self.tick_no, "t_ns": t_ns, "phases": [list(p) for p in phases],
-                "expect": _encode_counts(self.counts)}
-        self._tick.put(json.dumps(tick).encode())
-        pending = {name for names in phases for name in names}
-        if len(phases) > 1:
-            # services that publish nothing (the recorder) never hold up a tick: their inboxes
-            # are fixed by the counts all the same; the final flush waits for them
-            pending -= self.sinks
-        stall = self.ctx.config.run.stall_timeout_s
-        deadline = time.monotonic() + stall
-        while pending:
-            kind, item = self._next(deadline, "services " + ", ".join(sorted(pending)))
-            done = self._handle(kind, item)
-            if done is None or done["tick"] != self.tick_no or done["name"] not in pending:
-                continue
-            if done.get("error"):
-                raise RunError(
-                    f"service {done['name']} failed at t={t_ns / 1e9:.1f} s: {done['error']}"
-                )
-            pending.discard(done["name"])
-            self.counts.update(_decode_counts(done["counts"]))
-            deadline = time.monotonic() + stall
-        while self.watch.missing(self.counts):
-            self._handle(*self._next(deadline, "mission status"))
-        return self.watch.take(self.counts)
+    def run(self, on_tick: TickCallback | None = None) -> RunResult:
+        """Start the ticks and follow them to the end: a tick is over when every service that
+        publishes has sent its done message; the clock master's done says when the run ended."""
+        clock = self.schedule.phases[0][0]
+        working = [n for n in self.ctx.services if n not in self.sinks]
+        tick_ns = self.ctx.config.run.tick_ns
+        status: MissionStatus | None = None
+
+        def behind() -> str:
+            return "services " + ", ".join(self._behind())
+
+        self.deadline = time.monotonic() + self.ctx.config.run.stall_timeout_s
+        self._start.put(b"{}")
+        k = 0
+        try:
+            while True:
+                self._wait(lambda k=k: (clock, k) in self.dones, behind)
+                end = self.dones[(clock, k)].get("end")
+                if end:
+                    break
+                self.t_ns = k * tick_ns
+                self._wait(lambda k=k: all((n, k) in self.dones for n in working), behind)
+                for n in working:
+                    self.counts.update(_done_counts(self.dones.pop((n, k))))
+                self._wait(lambda: not self.watch.missing(self.counts), lambda: "mission status")
+                for env in self.watch.take(self.counts):
+                    status = env.decode()
+                if on_tick is not None:
+                    on_tick(self.t_ns, status)
+                k += 1
+        except KeyboardInterrupt:
+            return RunResult(self.t_ns, k, status, "interrupted")
+        flush = self.schedule.flush
+        self._wait(lambda: all((n, k) in self.dones for n in flush),
+                   lambda: "the flush of " + ", ".join(flush))
+        return RunResult(self.t_ns, k, status, end)
 
     def stop(self) -> None:
         self._stop.put(b"{}")
-
-    def close(self) -> None:
-        pass
 
 
 def run_zenoh(
@@ -327,9 +362,8 @@ def run_zenoh(
                 logs[name] = log_dir / f"{name}.log"
                 procs[name] = _spawn(name, ctx, endpoint, logs[name])
         backend.wait_ready()
-        schedule = Schedule.of(ctx.services)
-        return drive(backend, schedule, ctx.config.run.tick_ns,
-                     round(ctx.config.run.max_sim_time_s * 1e9), on_tick)
+        with frozen_heap():
+            return backend.run(on_tick)
     finally:
         if backend is not None:
             backend.stop()
@@ -415,7 +449,8 @@ def serve(
             raise RunError(f"run {namespace!r} has no service {name!r} (it has "
                            f"{', '.join(ctx.services)})")
         service = build(name, ctx)
-        _Worker(session, ctx, service, stop_flag).loop()
+        with frozen_heap():
+            _Worker(session, ctx, service, stop_flag).loop()
         return 0
     except _Stop:
         return 0
@@ -425,54 +460,65 @@ def serve(
         session.close()
 
 
-def _earlier_services(ctx: RunContext, name: str) -> list[str]:
-    """Services of the phases before `name`'s: their done messages start `name`'s step."""
-    phases = Schedule.of(ctx.services).phases
-    mine = next((i for i, names in enumerate(phases) if name in names), 0)
-    return [n for names in phases[:mine] for n in names]
-
-
 class _Worker:
+    """One service's half of the self-clocked barrier. Tick k of service X starts when X holds
+    the done message of tick k of every service in an earlier phase, and of tick k-1 of every
+    other service whose outputs X consumes: their counts say exactly which messages X takes, so X
+    steps on the same inbox as in process, and no coordinator sits between two ticks. The clock
+    master also waits for the status publishers, applies `ends_after` to the tick before, and
+    either steps or announces the end; the flushing services then step once more."""
+
     def __init__(self, session: zenoh.Session, ctx: RunContext, service: Any,
                  stop_flag: threading.Event) -> None:
         self.session, self.ctx, self.service, self.stop_flag = session, ctx, service, stop_flag
-        ns = ctx.run_id
+        ns, me = ctx.run_id, service.name
+        schedule = Schedule.of(ctx.services)
+        self.order = [n for names in schedule.phases for n in names]  # the in-process order
+        self.phase = {n: i for i, names in enumerate(schedule.phases) for n in names}
+        self.clock = schedule.phases[0][0]
+        self.flushes = me in schedule.flush
+        # whose done messages matter to us; narrowed as first done messages tell their outputs
+        self.outputs: dict[str, tuple[str, ...]] = {}
+        self.listen = frozenset(n for n in ctx.services if n != me and not spec(n).sink)
         self.q: queue.SimpleQueue[tuple[str, Any]] = queue.SimpleQueue()
-        self.inbox = Inbox(service.name, service.inputs)
-        self.sequencer = Sequencer(service.name)
-        prefix = f"vmnav/{ns}/"
+        self.inbox = Inbox(me, service.inputs)
+        self.sequencer = Sequencer(me)
+        for topic in service.outputs:
+            self.sequencer.counts[topic] = 0
+        self.prefix_len = len(f"vmnav/{ns}/")
+        q = self.q
         self._subs = [
-            session.declare_subscriber(topics.key(ns, pattern), lambda s: self.q.put(("data", s)))
+            session.declare_subscriber(topics.key(ns, pattern), _callback(q, "data"))
             for pattern in service.inputs
         ]
         self._subs += [
-            session.declare_subscriber(topics.control_key(ns, "ctl/tick"),
-                                       lambda s: self.q.put(("tick", s))),
-            session.declare_subscriber(topics.control_key(ns, "ctl/stop"),
-                                       lambda s: self.q.put(("stop", s))),
-            *[session.declare_subscriber(topics.control_key(ns, f"ctl/done/{name}"),
-                                         lambda s: self.q.put(("done", s)))
-              for name in _earlier_services(ctx, service.name)],
+            session.declare_subscriber(topics.control_key(ns, "ctl/start"),
+                                       _callback(q, "start")),
+            session.declare_subscriber(topics.control_key(ns, "ctl/stop"), _callback(q, "stop")),
             session.liveliness().declare_subscriber(
-                topics.control_key(ns, "live/*"), lambda s: self.q.put(("live", s)), history=True
+                topics.control_key(ns, "live/*"), _callback(q, "live"), history=True
             ),
         ]
-        self.prefix_len = len(prefix)
+        # one subscriber per service we may wait for, undeclared once we know we need not
+        self._done_subs = {
+            n: session.declare_subscriber(topics.control_key(ns, f"ctl/done/{n}"),
+                                          _callback(q, "done"))
+            for n in self.listen
+        }
         self.pubs = {
-            t: session.declare_publisher(
-                topics.key(ns, t), congestion_control=_BLOCK, express=True
-            )
+            t: session.declare_publisher(topics.key(ns, t), congestion_control=_BLOCK,
+                                         express=True)
             for t in service.outputs
         }
         self.done_pub = session.declare_publisher(
-            topics.control_key(ns, f"ctl/done/{service.name}"),
-            congestion_control=_BLOCK, express=True,
+            topics.control_key(ns, f"ctl/done/{me}"), congestion_control=_BLOCK, express=True,
         )
         self.dones: dict[tuple[str, int], dict[str, Any]] = {}
-        self.ticks: deque[dict[str, Any]] = deque()
+        self.counts: Counts = {}
+        self.started = False
+        self.last_status: bool | None = None  # the clock master's own, in the tick just stepped
         self.live: set[str] = set()
-        self._tokens = [session.liveliness().declare_token(
-            topics.control_key(ns, f"live/{service.name}"))]
+        self._tokens = [session.liveliness().declare_token(topics.control_key(ns, f"live/{me}"))]
         self.ready = False
 
     def _get(self) -> tuple[str, Any]:
@@ -491,8 +537,13 @@ class _Worker:
             for env in decode_batch(topic, s.payload.to_bytes(), att):
                 if self.inbox.accepts(env.topic, env.publisher):
                     self.inbox.put(env)
+        elif kind == "done":
+            done = _json_payload(s)
+            self.dones[(done["name"], done["tick"])] = done
+            if done["name"] not in self.outputs:
+                self._learn(done["name"], tuple(done["counts"]))
         elif kind == "live":
-            peer = str(s.key_expr).rsplit("/", 1)[-1]
+            peer = _last_chunk(s)
             if s.kind == zenoh.SampleKind.PUT:
                 self.live.add(peer)
                 want = set(self.ctx.services) | {COORDINATOR}
@@ -505,46 +556,87 @@ class _Worker:
                 raise RunError("the run's launcher went away")
         elif kind == "stop":
             raise _Stop
-        elif kind == "tick":  # kept in order: a tick may arrive while an earlier one waits
-            self.ticks.append(_json_payload(s))
-        elif kind == "done":
-            done = _json_payload(s)
-            self.dones[(done["name"], done["tick"])] = done
+        elif kind == "start":
+            self.started = True
+
+    def _learn(self, name: str, outputs: tuple[str, ...]) -> None:
+        """A service's first done message lists its outputs: stop waiting for it if we consume
+        none of them (and, for the clock master, it publishes no mission status)."""
+        self.outputs[name] = outputs
+        status = self.service.name == self.clock and topics.STATUS in outputs
+        consumed = any(wants(self.service.inputs, t) for t in outputs)
+        if name != self.clock and not status and not consumed:
+            self.listen = self.listen - {name}
+            self._done_subs.pop(name).undeclare()
+
+    def _done(self, name: str, tick: int) -> dict[str, Any]:
+        while (name, tick) not in self.dones:
+            self._handle(*self._get())
+        done = self.dones.pop((name, tick))
+        self.counts.update(_done_counts(done))
+        return done
+
+    def _await_tick(self, k: int) -> str | None:
+        """Gather what tick k needs; None when it runs, else why the run ended before it."""
+        if self.service.name != self.clock:
+            end = self._done(self.clock, k).get("end")
+            for name in self.order[1:] if k > 0 else ():  # our sources, the tick before
+                if name in self.listen:
+                    self._done(name, k - 1)
+            return end  # the run ended: the flush steps on the last tick's done messages
+        if k == 0:
+            return None
+        terminal = self.last_status
+        for name in self.order[1:]:
+            if name in self.listen:
+                flag = self._done(name, k - 1).get("status")
+                terminal = flag if flag is not None else terminal
+        return ends_after(terminal, (k - 1) * self.ctx.config.run.tick_ns,
+                          round(self.ctx.config.run.max_sim_time_s * 1e9))
 
     def loop(self) -> None:
+        me = self.service.name
+        while not self.started:
+            self._handle(*self._get())
+        k = 0
         while True:
-            while not self.ticks:
-                self._handle(*self._get())
-            tick = self.ticks.popleft()
-            t_ns, phases, number = tick["t_ns"], tick["phases"], tick["tick"]
-            mine = [i for i, names in enumerate(phases) if self.service.name in names]
-            if not mine:
-                continue
-            expected = _decode_counts(tick["expect"])
-            for earlier in phases[: mine[0]]:  # the phases before ours, this same tick
-                for name in earlier:
-                    while (name, number) not in self.dones:
-                        self._handle(*self._get())
-                    expected.update(_decode_counts(self.dones.pop((name, number))["counts"]))
-            while self.inbox.missing(expected):
-                self._handle(*self._get())
-            t_ns = tick["t_ns"]
-            try:
-                outs = self.service.step(t_ns, self.inbox.take(expected))
-                check_outputs(self.service, t_ns, outs)
-            except Exception as exc:
-                msg = str(exc) if isinstance(exc, VmnavError) else traceback.format_exc(limit=6)
-                print(msg, file=sys.stderr, flush=True)
-                self.done_pub.put(json.dumps({"name": self.service.name, "t_ns": t_ns,
-                                              "tick": number,
-                                              "error": msg.strip().splitlines()[-1]}).encode())
-                raise
-            by_topic: dict[str, list[Envelope]] = {}
-            for env in self.sequencer.stamp(outs):
-                by_topic.setdefault(env.topic, []).append(env)
-            for topic, envs in by_topic.items():
-                payload, attachment = encode_batch(envs)
-                self.pubs[topic].put(payload, attachment=attachment)
-            done = {"name": self.service.name, "t_ns": t_ns, "tick": number,
-                    "counts": [[self.service.name, t, n] for t, n in self.sequencer.counts.items()]}
-            self.done_pub.put(json.dumps(done).encode())
+            end = self._await_tick(k)
+            if end is not None:
+                if me == self.clock:
+                    self.done_pub.put(encode_done(me, k, dict(self.sequencer.counts), end=end))
+                elif self.flushes:
+                    self._step(k, (k - 1) * self.ctx.config.run.tick_ns, flush=True)
+                break
+            self._step(k, k * self.ctx.config.run.tick_ns)
+            k += 1
+        while True:  # until the launcher stops the run
+            self._handle(*self._get())
+
+    def _step(self, k: int, t_ns: int, flush: bool = False) -> None:
+        me = self.service.name
+        while self.inbox.missing(self.counts):
+            self._handle(*self._get())
+        try:
+            outs = self.service.step(t_ns, self.inbox.take(self.counts))
+            check_outputs(self.service, t_ns, outs)
+        except Exception as exc:
+            msg = str(exc) if isinstance(exc, VmnavError) else traceback.format_exc(limit=6)
+            print(msg, file=sys.stderr, flush=True)
+            self.done_pub.put(encode_done(me, k, dict(self.sequencer.counts),
+                                          error=msg.strip().splitlines()[-1]))
+            raise
+        by_topic: dict[str, list[Envelope]] = {}
+        status = None
+        for env in self.sequencer.stamp(outs):
+            by_topic.setdefault(env.topic, []).append(env)
+            if env.topic == topics.STATUS:
+                status = env.decode().terminal
+        for topic, envs in by_topic.items():
+            payload, attachment = encode_batch(envs)
+            self.pubs[topic].put(payload, attachment=attachment)
+        if me == self.clock:
+            self.last_status = status
+        flags: dict[str, Any] = {"flush": True} if flush else {}
+        if status is not None:
+            flags["status"] = status
+        self.done_pub.put(encode_done(me, k, dict(self.sequencer.counts), **flags))

@@ -1,0 +1,124 @@
+"""`vmnav bench mission`: a whole mission under both runners, as a user waits for it.
+
+Per run: start-up (from the launch to the first tick: processes, imports, the prior, the Zenoh
+sessions), the real-time factor of the ticks after it (simulated over wall seconds), and the
+peak resident memory of all the run's processes together, sampled every 0.1 s. Figures are
+medians over repeated runs; wall time is measured here only, never asserted in tests.
+"""
+
+from __future__ import annotations
+
+import statistics
+import tempfile
+import threading
+import time
+from pathlib import Path
+from typing import Any
+
+import psutil
+from rich.console import Console
+from rich.table import Table
+
+from vmnav.shared.config import load_config
+from vmnav.shared.runs import launch
+from vmnav.shared.wiring import graph
+
+MIB = 1024 * 1024
+
+
+class MemorySampler:
+    """Peak of the summed resident set of this process and all its descendants. The sum counts
+    pages that processes share (libraries, the interpreter) once per process: an upper bound.
+    The list of processes is refreshed every second (that scans all of /proc), their memory
+    read every `period_s`."""
+
+    def __init__(self, period_s: float = 0.1) -> None:
+        self.period_s = period_s
+        self.peak_bytes = 0
+        self.peak_processes = 0
+        self._procs: list[psutil.Process] = []
+        self._listed = 0.0
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._run, daemon=True)
+
+    def _sample(self) -> None:
+        if time.monotonic() - self._listed > 1.0:
+            me = psutil.Process()
+            self._procs = [me, *me.children(recursive=True)]
+            self._listed = time.monotonic()
+        total, n = 0, 0
+        for proc in self._procs:
+            try:
+                total += proc.memory_info().rss
+                n += 1
+            except psutil.Error:  # a process that just ended
+                continue
+        if total > self.peak_bytes:
+            self.peak_bytes, self.peak_processes = total, n
+
+    def _run(self) -> None:
+        while not self._stop.wait(self.period_s):
+            self._sample()
+
+    def __enter__(self) -> MemorySampler:
+        self._sample()
+        self._thread.start()
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self._stop.set()
+        self._thread.join()
+
+
+def mission_once(world: str, goal: int, prior: Path, runner: str, max_sim_s: float,
+                 out: Path) -> dict[str, Any]:
+    """One mission: start-up, running real-time factor, peak memory, how it ended."""
+    cfg = load_config(run={"max_sim_time_s": max_sim_s},
+                      mission={"world": world, "route": "planner", "goal": goal,
+                               "prior": str(prior)},
+                      control={"pose_source": "slam/pose"})
+    stamps: list[tuple[float, int]] = []
+
+    def on_tick(t_ns: int, status: Any) -> None:
+        stamps.append((time.perf_counter(), t_ns))
+
+    with MemorySampler() as mem:
+        t0 = time.perf_counter()
+        result = launch("mission", graph("mission"), cfg, runner, out, on_tick)
+        wall = time.perf_counter() - t0
+    (w0, s0), (w1, s1) = stamps[0], stamps[-1]
+    return {"startup_s": w0 - t0, "rtf": (s1 - s0) / 1e9 / (w1 - w0), "wall_s": wall,
+            "sim_s": result.end_ns / 1e9, "ticks": result.ticks,
+            "state": result.status.state if result.status else "none",
+            "peak_rss_mib": mem.peak_bytes / MIB, "processes": mem.peak_processes}
+
+
+def bench_mission(world: str, goal: int, prior: Path, runners: list[str], repeats: int,
+                  max_sim_s: float, console: Console) -> dict[str, Any]:
+    results: dict[str, Any] = {"world": world, "goal": goal, "prior": str(prior),
+                               "repeats": repeats}
+    with tempfile.TemporaryDirectory() as tmp:
+        for runner in runners:
+            runs = []
+            for i in range(repeats):
+                r = mission_once(world, goal, prior, runner, max_sim_s,
+                                 Path(tmp) / f"mission-{runner}-{i}.mcap")
+                runs.append(r)
+                console.print(f"mission {runner} run {i + 1}/{repeats}: start-up "
+                              f"{r['startup_s']:.1f} s, {r['rtf']:.1f}x real time, "
+                              f"{r['sim_s']:.0f} s simulated ({r['state']}), peak "
+                              f"{r['peak_rss_mib']:.0f} MiB in {r['processes']} processes")
+            results[runner] = {
+                key: statistics.median(r[key] for r in runs)
+                for key in ("startup_s", "rtf", "wall_s", "sim_s", "peak_rss_mib")
+            }
+            results[runner]["runs"] = runs
+    table = Table("runner", "start-up s", "x real time", "wall s", "sim s", "peak RSS MiB",
+                  title=f"vmnav bench mission: {Path(world).stem}, goal {goal} "
+                        f"(medians of {repeats})")
+    for runner in runners:
+        m = results[runner]
+        table.add_row(runner, f"{m['startup_s']:.1f}", f"{m['rtf']:.1f}", f"{m['wall_s']:.0f}",
+                      f"{m['sim_s']:.0f}", f"{m['peak_rss_mib']:.0f}")
+    Console().print(table)
+    return results
