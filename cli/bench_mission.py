@@ -1,8 +1,10 @@
 """`vmnav bench mission`: a whole mission under both runners, as a user waits for it.
 
-Per run: start-up (from the launch to the first tick: processes, imports, the prior, the Zenoh
-sessions), the real-time factor of the ticks after it (simulated over wall seconds), and the
-peak resident memory of all the run's processes together, sampled every 0.1 s. Figures are
+Per run: start-up, from the launch until simulated time passes `STARTUP_SIM_S` (what a run does
+once: processes, imports, Zenoh sessions, the prior, the first virtual map, the planner's
+roadmap: the vehicle starts moving only after all that), also the time to the first tick alone;
+the real-time factor of the ticks after start-up (simulated over wall seconds); the peak
+resident memory of all the run's processes together, sampled every 0.1 s. Figures are
 medians over repeated runs; wall time is measured here only, never asserted in tests.
 """
 
@@ -24,6 +26,7 @@ from vmnav.shared.runs import launch
 from vmnav.shared.wiring import graph
 
 MIB = 1024 * 1024
+STARTUP_SIM_S = 1.0
 
 
 class MemorySampler:
@@ -86,8 +89,10 @@ def mission_once(world: str, goal: int, prior: Path, runner: str, max_sim_s: flo
         t0 = time.perf_counter()
         result = launch("mission", graph("mission"), cfg, runner, out, on_tick)
         wall = time.perf_counter() - t0
-    (w0, s0), (w1, s1) = stamps[0], stamps[-1]
-    return {"startup_s": w0 - t0, "rtf": (s1 - s0) / 1e9 / (w1 - w0), "wall_s": wall,
+    (w0, s0) = next(s for s in stamps if s[1] >= STARTUP_SIM_S * 1e9)
+    w1, s1 = stamps[-1]
+    return {"startup_s": w0 - t0, "first_tick_s": stamps[0][0] - t0,
+            "rtf": (s1 - s0) / 1e9 / (w1 - w0), "wall_s": wall,
             "sim_s": result.end_ns / 1e9, "ticks": result.ticks,
             "state": result.status.state if result.status else "none",
             "peak_rss_mib": mem.peak_bytes / MIB, "processes": mem.peak_processes}
@@ -110,15 +115,18 @@ def bench_mission(world: str, goal: int, prior: Path, runners: list[str], repeat
                               f"{r['peak_rss_mib']:.0f} MiB in {r['processes']} processes")
             results[runner] = {
                 key: statistics.median(r[key] for r in runs)
-                for key in ("startup_s", "rtf", "wall_s", "sim_s", "peak_rss_mib")
+                for key in ("startup_s", "first_tick_s", "rtf", "wall_s", "sim_s",
+                            "peak_rss_mib")
             }
             results[runner]["runs"] = runs
-    table = Table("runner", "start-up s", "x real time", "wall s", "sim s", "peak RSS MiB",
+    table = Table("runner", "start-up s", "first tick s", "x real time", "wall s", "sim s",
+                  "peak RSS MiB",
                   title=f"vmnav bench mission: {Path(world).stem}, goal {goal} "
                         f"(medians of {repeats})")
     for runner in runners:
         m = results[runner]
-        table.add_row(runner, f"{m['startup_s']:.1f}", f"{m['rtf']:.1f}", f"{m['wall_s']:.0f}",
+        table.add_row(runner, f"{m['startup_s']:.1f}", f"{m['first_tick_s']:.1f}",
+                      f"{m['rtf']:.1f}", f"{m['wall_s']:.0f}",
                       f"{m['sim_s']:.0f}", f"{m['peak_rss_mib']:.0f}")
     Console().print(table)
     return results

@@ -784,6 +784,35 @@ def bench_bus(
         print(json.dumps(results))
 
 
+@bench_app.command("mission")
+def bench_mission(
+    world: Annotated[str, typer.Option(callback=_check_world, help="the world of the mission")]
+    = "marina",
+    goal: Annotated[int, typer.Option(min=1, max=3, help="the world's goal 1, 2 or 3")] = 1,
+    prior: Annotated[Path | None, typer.Option(help="the prior exploration [default: recordings/"
+                                               "explore-<world>-0.mcap, explored first when "
+                                               "missing]")] = None,
+    runners: Annotated[list[str] | None, typer.Option("--runner", help="zenoh and/or inproc "
+                                                      "[default: both]")] = None,
+    repeats: Annotated[int, typer.Option(min=1, help="repeated missions per runner")] = 3,
+    max_sim_time: MaxSimOpt = 1800.0,
+    json_out: Annotated[bool, typer.Option("--json", help="print JSON")] = False,
+) -> None:
+    """A whole mission per run: start-up (launch to first tick), real-time factor of the ticks
+    after it, and peak resident memory of all its processes together, under each runner."""
+    from vmnav.cli.bench import prior_of
+    from vmnav.cli.bench_mission import bench_mission as run_bench
+    from vmnav.shared.runs import RUNNERS
+
+    for r in runners or []:
+        if r not in RUNNERS:
+            raise typer.BadParameter(f"choose from {', '.join(RUNNERS)}", param_hint="--runner")
+    results = run_bench(world, goal, prior or prior_of(world, console), runners or
+                        ["zenoh", "inproc"], repeats, max_sim_time, console)
+    if json_out:
+        print(json.dumps(results))
+
+
 @bench_app.command("sim")
 def bench_sim(
     world: Annotated[str, typer.Option(callback=_check_world, help="world to simulate")]

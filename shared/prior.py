@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import os
 import tempfile
+import zipfile
 from dataclasses import dataclass
 from functools import lru_cache
 from pathlib import Path
@@ -98,8 +99,8 @@ def _read_compact(path: Path, stamp: np.ndarray) -> Payloads | None:
             blob, ends = z["scans"].tobytes(), z["scan_ends"].tolist()
             scans = [blob[a:b] for a, b in zip([0, *ends[:-1]], ends, strict=True)]
             return z["graph"].tobytes(), scans, z["occupancy"].tobytes(), str(z["world"])
-    except (OSError, KeyError, ValueError):  # absent, cut short, or of another layout
-        return None
+    except (OSError, KeyError, ValueError, EOFError, zipfile.BadZipFile):  # absent, cut short,
+        return None  # or of another layout
 
 
 def _write_compact(path: Path, stamp: np.ndarray, payloads: Payloads) -> None:

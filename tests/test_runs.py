@@ -3,8 +3,12 @@ runner and across them; a different seed does not."""
 
 from __future__ import annotations
 
+import threading
+
+import psutil
 import pytest
 
+from vmnav.shared.errors import RunError
 from vmnav.shared.recording import inspect, payload_digest
 from vmnav.shared.runs import launch
 from vmnav.shared.wiring import graph
@@ -78,3 +82,37 @@ def test_six_services_run_under_zenoh(tmp_path):
     blobs = {c.publisher: c.count for c in inspect(tmp_path / "bench.mcap").channels
              if c.topic == "bench/blob"}
     assert blobs == {"toy-load-1": 21, "toy-load-2": 21, "toy-load-3": 21}  # one per tick each
+
+
+def test_both_runners_end_a_run_on_the_same_tick(tmp_path):
+    """Over Zenoh the clock master decides the end from done messages; in process one loop does:
+    the same rule, the same last tick, the same status."""
+    results = {r: toy_run(r, tmp_path / f"{r}.mcap", toy_config(sim_s=120.0))
+               for r in ("inproc", "zenoh")}
+    a, b = results["inproc"], results["zenoh"]
+    assert a.stop_reason == b.stop_reason == "terminal"
+    assert (a.ticks, a.end_ns) == (b.ticks, b.end_ns)
+    assert a.status == b.status
+    limited = toy_run("zenoh", tmp_path / "limit.mcap", toy_config(sim_s=3.0))
+    assert limited.stop_reason == "time-limit" and limited.ticks == 31
+    assert limited.end_ns == 3_000_000_000
+
+
+def test_a_stalled_service_stops_the_zenoh_run_naming_it(tmp_path):
+    """SIGSTOP freezes the controller without ending it: no service may step past it, and the
+    launcher says whom the run waits for. SIGCONT later lets it take the stop and exit."""
+    cfg = toy_config(sim_s=600.0, target_xy_m=(1e6, 0.0)).with_overrides(
+        run={"stall_timeout_s": 3.0})
+    ticks = []
+
+    def on_tick(t_ns, status):
+        ticks.append(t_ns)
+        if len(ticks) == 50:
+            victim = next(p for p in psutil.Process().children(recursive=True)
+                          if "service toy-controller " in " ".join(p.cmdline()) + " ")
+            victim.suspend()
+            threading.Timer(6.0, victim.resume).start()
+
+    with pytest.raises(RunError, match=r"run stalled: no progress for 3 s while waiting for "
+                                       r"services toy-controller$"):
+        toy_run("zenoh", tmp_path / "r.mcap", cfg, on_tick=on_tick)
