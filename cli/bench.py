@@ -24,16 +24,30 @@ from vmnav.shared.runs import launch
 from vmnav.shared.wiring import graph
 
 
-def lockstep_ticks_per_s(runner: str, ticks: int, workdir: Path) -> float:
-    """Ticks per wall second of the 6-service bench graph, start-up excluded."""
+def lockstep_ticks_per_s(runner: str, ticks: int, workdir: Path) -> tuple[float, float]:
+    """Ticks per wall second of the 6-service bench graph, start-up excluded, and the CPU time
+    all its processes spend per tick (user + system, between 10 % and 80 % of the run): on a
+    shared machine the second figure varies less than the first."""
+    import psutil
+
     cfg = load_config(
         run={"max_sim_time_s": ticks / 10.0, "tick_hz": 10.0},
         toy={"target_xy_m": (1e6, 0.0)},  # never reached: the run lasts all its ticks
     )
     stamps: list[float] = []
-    launch("bench", graph("bench"), cfg, runner, workdir / f"bench-{runner}.mcap",
-           lambda t, s: stamps.append(time.perf_counter()))
-    return (len(stamps) - 1) / (stamps[-1] - stamps[0])
+    cpu: list[float] = []
+    window = (max(1, ticks // 10), max(2, ticks * 8 // 10))
+
+    def on_tick(t_ns: int, status: Any) -> None:
+        stamps.append(time.perf_counter())
+        if len(stamps) in window:
+            me = psutil.Process()
+            times = [p.cpu_times() for p in (me, *me.children(recursive=True))]
+            cpu.append(sum(t.user + t.system for t in times))
+
+    launch("bench", graph("bench"), cfg, runner, workdir / f"bench-{runner}.mcap", on_tick)
+    cpu_ms = 1e3 * (cpu[1] - cpu[0]) / (window[1] - window[0]) if len(cpu) == 2 else float("nan")
+    return (len(stamps) - 1) / (stamps[-1] - stamps[0]), cpu_ms
 
 
 def throughput(size_bytes: int, messages: int) -> dict[str, float]:
@@ -85,12 +99,16 @@ def bench_bus(ticks: int, repeats: int, messages: int, console: Console) -> dict
     results: dict[str, Any] = {"repeats": repeats, "ticks": ticks, "services": 6}
     with tempfile.TemporaryDirectory() as tmp:
         for runner in ("inproc", "zenoh"):
-            runs = []
+            runs, cpus = [], []
             for i in range(repeats):
-                runs.append(lockstep_ticks_per_s(runner, ticks, Path(tmp)))
-                console.print(f"lockstep {runner} run {i + 1}/{repeats}: {runs[-1]:.0f} ticks/s")
+                rate, cpu_ms = lockstep_ticks_per_s(runner, ticks, Path(tmp))
+                runs.append(rate)
+                cpus.append(cpu_ms)
+                console.print(f"lockstep {runner} run {i + 1}/{repeats}: {rate:.0f} ticks/s, "
+                              f"{cpu_ms:.2f} ms CPU per tick")
             results[f"ticks_per_s_{runner}"] = statistics.median(runs)
             results[f"ticks_per_s_{runner}_runs"] = runs
+            results[f"cpu_ms_per_tick_{runner}"] = statistics.median(cpus)
     for size in (1_000, 100_000):
         runs = [throughput(size, messages) for _ in range(repeats)]
         key = f"{size // 1000}kb"
@@ -100,6 +118,9 @@ def bench_bus(ticks: int, repeats: int, messages: int, console: Console) -> dict
     table = Table("figure", "median", title=f"vmnav bench bus ({repeats} repeats)")
     table.add_row("lockstep ticks/s, 6 services, inproc", f"{results['ticks_per_s_inproc']:.0f}")
     table.add_row("lockstep ticks/s, 6 services, zenoh", f"{results['ticks_per_s_zenoh']:.0f}")
+    for runner in ("inproc", "zenoh"):
+        table.add_row(f"lockstep CPU ms per tick, all processes, {runner}",
+                      f"{results[f'cpu_ms_per_tick_{runner}']:.2f}")
     for key in ("1kb", "100kb"):
         table.add_row(f"throughput {key}: msgs/s", f"{results[f'throughput_{key}_msgs_per_s']:.0f}")
         table.add_row(f"throughput {key}: MB/s", f"{results[f'throughput_{key}_mb_per_s']:.1f}")

@@ -30,14 +30,16 @@ STARTUP_SIM_S = 1.0
 
 
 class MemorySampler:
-    """Peak of the summed resident set of this process and all its descendants. The sum counts
-    pages that processes share (libraries, the interpreter) once per process: an upper bound.
-    The list of processes is refreshed every second (that scans all of /proc), their memory
-    read every `period_s`."""
+    """Peak memory of this process and all its descendants together, two ways: the summed
+    resident sets (pages that processes share, such as libraries, count once per process: an
+    upper bound) and the summed proportional sets (a shared page split among its users: what
+    the run takes from the machine). The list of processes is refreshed every second (that scans
+    all of /proc), their memory read every `period_s`."""
 
-    def __init__(self, period_s: float = 0.1) -> None:
+    def __init__(self, period_s: float = 0.2) -> None:
         self.period_s = period_s
-        self.peak_bytes = 0
+        self.peak_rss = 0
+        self.peak_pss = 0
         self.peak_processes = 0
         self._procs: list[psutil.Process] = []
         self._listed = 0.0
@@ -49,15 +51,16 @@ class MemorySampler:
             me = psutil.Process()
             self._procs = [me, *me.children(recursive=True)]
             self._listed = time.monotonic()
-        total, n = 0, 0
+        rss, pss, n = 0, 0, 0
         for proc in self._procs:
             try:
-                total += proc.memory_info().rss
-                n += 1
+                full = proc.memory_full_info()
             except psutil.Error:  # a process that just ended
                 continue
-        if total > self.peak_bytes:
-            self.peak_bytes, self.peak_processes = total, n
+            rss, pss, n = rss + full.rss, pss + full.pss, n + 1
+        self.peak_pss = max(self.peak_pss, pss)
+        if rss > self.peak_rss:
+            self.peak_rss, self.peak_processes = rss, n
 
     def _run(self) -> None:
         while not self._stop.wait(self.period_s):
@@ -95,7 +98,8 @@ def mission_once(world: str, goal: int, prior: Path, runner: str, max_sim_s: flo
             "rtf": (s1 - s0) / 1e9 / (w1 - w0), "wall_s": wall,
             "sim_s": result.end_ns / 1e9, "ticks": result.ticks,
             "state": result.status.state if result.status else "none",
-            "peak_rss_mib": mem.peak_bytes / MIB, "processes": mem.peak_processes}
+            "peak_rss_mib": mem.peak_rss / MIB, "peak_pss_mib": mem.peak_pss / MIB,
+            "processes": mem.peak_processes}
 
 
 def bench_mission(world: str, goal: int, prior: Path, runners: list[str], repeats: int,
@@ -112,21 +116,22 @@ def bench_mission(world: str, goal: int, prior: Path, runners: list[str], repeat
                 console.print(f"mission {runner} run {i + 1}/{repeats}: start-up "
                               f"{r['startup_s']:.1f} s, {r['rtf']:.1f}x real time, "
                               f"{r['sim_s']:.0f} s simulated ({r['state']}), peak "
-                              f"{r['peak_rss_mib']:.0f} MiB in {r['processes']} processes")
+                              f"{r['peak_pss_mib']:.0f} MiB PSS, {r['peak_rss_mib']:.0f} MiB RSS "
+                              f"in {r['processes']} processes")
             results[runner] = {
                 key: statistics.median(r[key] for r in runs)
                 for key in ("startup_s", "first_tick_s", "rtf", "wall_s", "sim_s",
-                            "peak_rss_mib")
+                            "peak_rss_mib", "peak_pss_mib")
             }
             results[runner]["runs"] = runs
     table = Table("runner", "start-up s", "first tick s", "x real time", "wall s", "sim s",
-                  "peak RSS MiB",
+                  "peak PSS MiB", "peak RSS MiB",
                   title=f"vmnav bench mission: {Path(world).stem}, goal {goal} "
                         f"(medians of {repeats})")
     for runner in runners:
         m = results[runner]
         table.add_row(runner, f"{m['startup_s']:.1f}", f"{m['first_tick_s']:.1f}",
                       f"{m['rtf']:.1f}", f"{m['wall_s']:.0f}",
-                      f"{m['sim_s']:.0f}", f"{m['peak_rss_mib']:.0f}")
+                      f"{m['sim_s']:.0f}", f"{m['peak_pss_mib']:.0f}", f"{m['peak_rss_mib']:.0f}")
     Console().print(table)
     return results

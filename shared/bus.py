@@ -14,7 +14,8 @@ from __future__ import annotations
 import struct
 from collections import defaultdict
 from collections.abc import Iterable, Sequence
-from dataclasses import dataclass, replace
+from dataclasses import dataclass
+from functools import lru_cache
 from typing import Any, Protocol, runtime_checkable
 
 from vmnav.shared import topics
@@ -93,6 +94,11 @@ def close_service(service: Service) -> None:
 
 
 def wants(service_inputs: Iterable[str], topic: str) -> bool:
+    return _wants(tuple(service_inputs), topic)
+
+
+@lru_cache(maxsize=4096)
+def _wants(service_inputs: tuple[str, ...], topic: str) -> bool:  # asked for every message
     return any(topics.matches(p, topic) for p in service_inputs)
 
 
@@ -108,7 +114,7 @@ class Sequencer:
         for env in envelopes:
             seq = self.counts[env.topic]
             self.counts[env.topic] = seq + 1
-            out.append(replace(env, publisher=self.publisher, seq=seq))
+            out.append(Envelope(env.topic, env.stamp_ns, env.payload, self.publisher, seq))
         return out
 
 
@@ -126,7 +132,7 @@ class Inbox:
         self._taken: dict[tuple[str, str], int] = defaultdict(int)  # seqs below this were taken
 
     def accepts(self, topic: str, publisher: str) -> bool:
-        return publisher != self.owner and wants(self.inputs, topic)
+        return publisher != self.owner and _wants(self.inputs, topic)
 
     def put(self, env: Envelope) -> None:
         self._pending[(env.publisher, env.topic)][env.seq] = env

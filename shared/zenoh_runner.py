@@ -373,8 +373,9 @@ def run_zenoh(
 
 
 def _spawn(name: str, ctx: RunContext, endpoint: str, log: Path) -> subprocess.Popen[bytes]:
-    cmd = [sys.executable, "-m", "vmnav.cli", "service", name, "--namespace", ctx.run_id,
-           "--connect", endpoint]
+    # `vmnav service` without the CLI's own imports (typer, rich): half a second less per process
+    cmd = [sys.executable, "-m", "vmnav.shared.zenoh_runner", "service", name, "--namespace",
+           ctx.run_id, "--connect", endpoint]
     if ctx.config.zenoh.config_file:
         cmd += ["--zenoh-config", str(ctx.config.zenoh.config_file)]
     env = dict(os.environ)
@@ -640,3 +641,29 @@ class _Worker:
         if status is not None:
             flags["status"] = status
         self.done_pub.put(encode_done(me, k, dict(self.sequencer.counts), **flags))
+
+
+def service_main(argv: Sequence[str]) -> int:
+    """`python -m vmnav.shared.zenoh_runner service NAME --namespace RUN [--connect EP]
+    [--zenoh-config F]`: what a launcher starts for each service, as `vmnav service` does."""
+    import argparse
+
+    parser = argparse.ArgumentParser(prog="vmnav service")
+    parser.add_argument("command", choices=["service"])
+    parser.add_argument("name")
+    parser.add_argument("--namespace", required=True)
+    parser.add_argument("--connect", action="append", default=[])
+    parser.add_argument("--zenoh-config", type=Path)
+    args = parser.parse_args(argv)
+    try:
+        spec(args.name)  # an unknown service is a clear error before any network work
+        return serve(args.name, args.namespace, args.connect, args.zenoh_config)
+    except VmnavError as exc:
+        print(f"error: {exc}", file=sys.stderr, flush=True)
+        return 1
+
+
+if __name__ == "__main__":
+    from vmnav.shared.zenoh_runner import service_main as main  # the module, not this copy
+
+    sys.exit(main(sys.argv[1:]))
