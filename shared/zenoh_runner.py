@@ -19,11 +19,13 @@ queue; all work happens on the process's main thread.
 
 from __future__ import annotations
 
+import base64
 import json
 import os
 import queue
 import signal
 import socket
+import struct
 import subprocess
 import sys
 import threading
@@ -42,13 +44,11 @@ from vmnav.shared.bus import (
     Inbox,
     Sequencer,
     close_service,
-    decode_batch,
     encode_batch,
     wants,
 )
 from vmnav.shared.errors import RunError, VmnavError
 from vmnav.shared.lockstep import (
-    WATCHED,
     RunResult,
     TickCallback,
     check_outputs,
@@ -113,24 +113,42 @@ def _json_payload(sample: Any) -> dict[str, Any]:
     return json.loads(sample.payload.to_bytes())
 
 
-def _encode_counts(counts: Counts) -> list[list[Any]]:
-    return [[p, t, n] for (p, t), n in sorted(counts.items())]
-
-
-def _decode_counts(rows: list[list[Any]]) -> Counts:
-    return {(p, t): n for p, t, n in rows}
-
-
 # ---------------------------------------------------------------------------------------------
 # Done messages: the self-clocked barrier
 
 
 def encode_done(name: str, tick: int, counts: dict[str, int], **flags: Any) -> bytes:
-    """`@ctl/done/<name>`: `name` finished tick `tick`; `counts` are its messages sent so far per
-    topic (every declared output, sent or not, so that the first done says what it publishes).
-    Flags: `status` (whether its last mission status this tick is terminal), `end` (the clock
-    master: the run ended before this tick, and why), `flush`, `error`."""
+    """What a service says when it finished tick `tick`: `counts` are its messages sent so far
+    per topic (every declared output, sent or not, so that the first says what it publishes).
+    Flags: `status` (whether its last mission status this tick is terminal) and `statuses` (those
+    messages: stamp, seq, base64 payload), `end` (the clock master: the run ended before this
+    tick, and why), `flush`, `error`."""
     return json.dumps({"name": name, "tick": tick, "counts": counts, **flags}).encode()
+
+
+def encode_step(done: bytes, envs: Sequence[Envelope]) -> tuple[bytes, bytes]:
+    """`@step/<name>`: one sample per step of a service: its outputs (payloads concatenated)
+    and, as the attachment, its done message followed by each output's topic, stamp, seq and
+    length. A consumer gets the data and the barrier's counts of a step at once."""
+    items = json.dumps([[e.topic, e.stamp_ns, e.seq, len(e.payload)] for e in envs]).encode()
+    return b"".join(e.payload for e in envs), _LEN.pack(len(done)) + done + items
+
+
+def decode_step(payload: bytes, attachment: bytes) -> tuple[dict[str, Any], list[Envelope]]:
+    (n,) = _LEN.unpack_from(attachment)
+    done = json.loads(attachment[_LEN.size : _LEN.size + n])
+    publisher, pos, envs = done["name"], 0, []
+    for topic, stamp_ns, seq, length in json.loads(attachment[_LEN.size + n :]):
+        envs.append(Envelope(topic, stamp_ns, payload[pos : pos + length], publisher, seq))
+        pos += length
+    return done, envs
+
+
+_LEN = struct.Struct("<I")
+
+
+def _put(publisher: zenoh.Publisher, payload: bytes, attachment: bytes) -> None:
+    publisher.put(payload, attachment=attachment)
 
 
 def _done_counts(done: dict[str, Any]) -> Counts:
@@ -153,8 +171,9 @@ def _last_chunk(sample: Any) -> str:
 
 class ZenohBackend:
     """The launcher's part: starts the run, then only watches it. The ticks are clocked by the
-    services themselves (see `_Worker`); the launcher follows their done messages to report
-    progress and status, and notices services that fail, die or stall."""
+    services themselves (see `_Worker`); the launcher follows the done messages of the clock
+    master and of the mission-status publishers to report progress and status, and notices
+    services that fail, die or stall."""
 
     def __init__(
         self,
@@ -181,18 +200,10 @@ class ZenohBackend:
             live.declare_subscriber(topics.control_key(ns, "ready/*"),
                                     _callback(self.events, "ready"), history=True),
         ]
-        self._keep += [
-            session.declare_subscriber(topics.key(ns, t),
-                                       _callback(self.events, "data:" + t))
-            for t in WATCHED
-        ]
         self._token = live.declare_token(topics.control_key(ns, "live/" + COORDINATOR))
-        self.watch = Inbox(COORDINATOR, WATCHED)
         self.schedule = Schedule.of(ctx.services)
-        self.sinks = {n for n in ctx.services if spec(n).sink}
+        self.clock = self.schedule.phases[0][0]
         self.dones: dict[tuple[str, int], dict[str, Any]] = {}
-        self.last_tick: dict[str, int] = {}
-        self.counts: Counts = {}
         self.live: set[str] = set()
         self.ready: set[str] = set()
         self.t_ns = 0
@@ -201,18 +212,12 @@ class ZenohBackend:
     # -- events
 
     def _handle(self, kind: str, item: Any) -> None:
-        if kind.startswith("data:"):
-            att = item.attachment.to_bytes() if item.attachment is not None else b""
-            for env in decode_batch(kind[5:], item.payload.to_bytes(), att):
-                self.watch.put(env)
-            return
         if kind == "done":
             done = _json_payload(item)
             if done.get("error"):
                 t = done["tick"] * self.ctx.config.run.tick_ns / 1e9
                 raise RunError(f"service {done['name']} failed at t={t:.1f} s: {done['error']}")
             self.dones[(done["name"], done["tick"])] = done
-            self.last_tick[done["name"]] = done["tick"]
             self.deadline = time.monotonic() + self.ctx.config.run.stall_timeout_s
             return
         name = _last_chunk(item)
@@ -247,14 +252,25 @@ class ZenohBackend:
             if proc.poll() is not None:
                 raise RunError(self._death_message(name))
 
-    def _behind(self) -> list[str]:
-        """The services a stalled run waits for: those furthest behind (the clock master when
-        everybody else is level with it, since it steps first)."""
-        working = [n for n in self.ctx.services if n not in self.sinks]
-        ticks = {n: self.last_tick.get(n, -1) for n in working}
-        low = min(ticks.values())
-        names = [n for n, k in ticks.items() if k == low]
-        return names if len(names) < len(working) else [self.schedule.phases[0][0]]
+    def _behind(self) -> str:
+        """Whom a stalled run waits for: services that do not answer (frozen, or stuck in a
+        step), else those furthest behind (the clock master when all are level: it steps
+        first). Asked only when the run stalled."""
+        ticks: dict[str, int] = {}
+        key = topics.control_key(self.ctx.run_id, "ctl/progress/*")
+        for reply in self.session.get(key, target=zenoh.QueryTarget.ALL, timeout=2.0):
+            if reply.ok is not None:
+                answer = json.loads(reply.ok.payload.to_bytes())
+                ticks[answer["name"]] = answer["tick"]
+        silent = [n for n in self.ctx.services if n not in ticks]
+        working = {n: k for n, k in ticks.items() if not spec(n).sink}
+        if silent or not working:
+            names = silent
+        else:
+            low = min(working.values())
+            names = [n for n, k in working.items() if k == low]
+            names = names if len(names) < len(working) else [self.clock]
+        return "services " + ", ".join(names)
 
     def _wait(self, until: Callable[[], bool], waiting_for: Callable[[], str],
               stalled: Callable[[], str] | None = None) -> None:
@@ -281,32 +297,33 @@ class ZenohBackend:
     # -- watching the self-clocked run
 
     def run(self, on_tick: TickCallback | None = None) -> RunResult:
-        """Start the ticks and follow them to the end: a tick is over when every service that
-        publishes has sent its done message; the clock master's done says when the run ended."""
-        clock = self.schedule.phases[0][0]
-        working = [n for n in self.ctx.services if n not in self.sinks]
+        """Start the ticks and follow them to the end. Every service reports its first tick
+        (with its outputs); after that only the clock master and the services that publish
+        the mission status report each tick, and the clock master's report says when the run
+        ended."""
         tick_ns = self.ctx.config.run.tick_ns
         status: MissionStatus | None = None
-
-        def behind() -> str:
-            return "services " + ", ".join(self._behind())
-
+        reporters: list[str] = list(self.ctx.services)  # at tick 0: everybody
         self.deadline = time.monotonic() + self.ctx.config.run.stall_timeout_s
         self._start.put(b"{}")
         k = 0
         try:
             while True:
-                self._wait(lambda k=k: (clock, k) in self.dones, behind)
-                end = self.dones[(clock, k)].get("end")
+                self._wait(lambda k=k: (self.clock, k) in self.dones, self._behind)
+                end = self.dones[(self.clock, k)].get("end")
                 if end:
                     break
                 self.t_ns = k * tick_ns
-                self._wait(lambda k=k: all((n, k) in self.dones for n in working), behind)
-                for n in working:
-                    self.counts.update(_done_counts(self.dones.pop((n, k))))
-                self._wait(lambda: not self.watch.missing(self.counts), lambda: "mission status")
-                for env in self.watch.take(self.counts):
-                    status = env.decode()
+                self._wait(lambda k=k, r=reporters: all((n, k) in self.dones for n in r),
+                           self._behind)
+                dones = [self.dones.pop((n, k)) for n in reporters]
+                statuses = sorted((stamp, d["name"], seq, payload) for d in dones
+                                  for stamp, seq, payload in d.get("statuses", ()))
+                if statuses:
+                    status = MissionStatus.decode(base64.b64decode(statuses[-1][3]))
+                if k == 0:
+                    reporters = [d["name"] for d in dones
+                                 if d["name"] == self.clock or topics.STATUS in d["counts"]]
                 if on_tick is not None:
                     on_tick(self.t_ns, status)
                 k += 1
@@ -463,11 +480,18 @@ def serve(
 
 class _Worker:
     """One service's half of the self-clocked barrier. Tick k of service X starts when X holds
-    the done message of tick k of every service in an earlier phase, and of tick k-1 of every
-    other service whose outputs X consumes: their counts say exactly which messages X takes, so X
-    steps on the same inbox as in process, and no coordinator sits between two ticks. The clock
-    master also waits for the status publishers, applies `ends_after` to the tick before, and
-    either steps or announces the end; the flushing services then step once more."""
+    the step of tick k of every service in an earlier phase, and of tick k-1 of every other
+    service whose outputs X consumes: each step sample carries its publisher's counts, which say
+    exactly which messages X takes, so X steps on the same inbox as in process, and no
+    coordinator sits between two ticks. The clock master also waits for the status publishers,
+    applies `ends_after` to the tick before, and either steps or announces the end; the
+    flushing services then step once more.
+
+    A step travels as one sample (`@step/<name>`, see `encode_step`) to the services that
+    consume it; on the data topics' own keys only when something else (`vmnav record`, a
+    bridge) subscribes to them. The launcher hears a done message at tick 0 from everybody, and
+    after that only from the clock master and the mission-status publishers; a queryable
+    tells it how far this service got, when it asks."""
 
     def __init__(self, session: zenoh.Session, ctx: RunContext, service: Any,
                  stop_flag: threading.Event) -> None:
@@ -475,52 +499,57 @@ class _Worker:
         ns, me = ctx.run_id, service.name
         schedule = Schedule.of(ctx.services)
         self.order = [n for names in schedule.phases for n in names]  # the in-process order
-        self.phase = {n: i for i, names in enumerate(schedule.phases) for n in names}
         self.clock = schedule.phases[0][0]
         self.flushes = me in schedule.flush
-        # whose done messages matter to us; narrowed as first done messages tell their outputs
-        self.outputs: dict[str, tuple[str, ...]] = {}
+        self.reports = me == self.clock or topics.STATUS in service.outputs
+        self.publishes = not spec(me).sink
+        # whose steps matter to us; narrowed as first steps tell their outputs
         self.listen = frozenset(n for n in ctx.services if n != me and not spec(n).sink)
         self.q: queue.SimpleQueue[tuple[str, Any]] = queue.SimpleQueue()
         self.inbox = Inbox(me, service.inputs)
         self.sequencer = Sequencer(me)
         for topic in service.outputs:
             self.sequencer.counts[topic] = 0
-        self.prefix_len = len(f"vmnav/{ns}/")
         q = self.q
+        live = session.liveliness()
+        self._progress_key = topics.control_key(ns, f"ctl/progress/{me}")
         self._subs = [
-            session.declare_subscriber(topics.key(ns, pattern), _callback(q, "data"))
-            for pattern in service.inputs
-        ]
-        self._subs += [
             session.declare_subscriber(topics.control_key(ns, "ctl/start"),
                                        _callback(q, "start")),
             session.declare_subscriber(topics.control_key(ns, "ctl/stop"), _callback(q, "stop")),
-            session.liveliness().declare_subscriber(
-                topics.control_key(ns, "live/*"), _callback(q, "live"), history=True
-            ),
+            live.declare_subscriber(topics.control_key(ns, "live/*"), _callback(q, "live"),
+                                    history=True),
+            session.declare_queryable(self._progress_key,
+                                      zenoh.handlers.Callback(self._progress, indirect=False)),
         ]
         # one subscriber per service we may wait for, undeclared once we know we need not
-        self._done_subs = {
-            n: session.declare_subscriber(topics.control_key(ns, f"ctl/done/{n}"),
-                                          _callback(q, "done"))
+        self._step_subs = {
+            n: session.declare_subscriber(topics.control_key(ns, f"step/{n}"),
+                                          _callback(q, "step"))
             for n in self.listen
         }
-        self.pubs = {
+        self.step_pub = session.declare_publisher(
+            topics.control_key(ns, f"step/{me}"), congestion_control=_BLOCK, express=True)
+        self.done_pub = session.declare_publisher(
+            topics.control_key(ns, f"ctl/done/{me}"), congestion_control=_BLOCK, express=True)
+        self.pubs = {  # the data topics, for whoever listens outside the run
             t: session.declare_publisher(topics.key(ns, t), congestion_control=_BLOCK,
                                          express=True)
             for t in service.outputs
         }
-        self.done_pub = session.declare_publisher(
-            topics.control_key(ns, f"ctl/done/{me}"), congestion_control=_BLOCK, express=True,
-        )
         self.dones: dict[tuple[str, int], dict[str, Any]] = {}
         self.counts: Counts = {}
         self.started = False
+        self.tick = -1  # the last tick stepped
         self.last_status: bool | None = None  # the clock master's own, in the tick just stepped
         self.live: set[str] = set()
-        self._tokens = [session.liveliness().declare_token(topics.control_key(ns, f"live/{me}"))]
+        self._tokens = [live.declare_token(topics.control_key(ns, f"live/{me}"))]
         self.ready = False
+
+    def _progress(self, query: zenoh.Query) -> None:  # on Zenoh's thread
+        with query:  # on our own key: replies to a wildcard query are told apart by key
+            query.reply(self._progress_key, json.dumps({"name": self.service.name,
+                                                        "tick": self.tick}).encode())
 
     def _get(self) -> tuple[str, Any]:
         while True:
@@ -532,16 +561,14 @@ class _Worker:
                 continue
 
     def _handle(self, kind: str, s: Any) -> None:
-        if kind == "data":
-            topic = str(s.key_expr)[self.prefix_len :]
+        if kind == "step":
             att = s.attachment.to_bytes() if s.attachment is not None else b""
-            for env in decode_batch(topic, s.payload.to_bytes(), att):
+            done, envs = decode_step(s.payload.to_bytes(), att)
+            for env in envs:
                 if self.inbox.accepts(env.topic, env.publisher):
                     self.inbox.put(env)
-        elif kind == "done":
-            done = _json_payload(s)
             self.dones[(done["name"], done["tick"])] = done
-            if done["name"] not in self.outputs:
+            if done["tick"] == 0:
                 self._learn(done["name"], tuple(done["counts"]))
         elif kind == "live":
             peer = _last_chunk(s)
@@ -561,14 +588,13 @@ class _Worker:
             self.started = True
 
     def _learn(self, name: str, outputs: tuple[str, ...]) -> None:
-        """A service's first done message lists its outputs: stop waiting for it if we consume
-        none of them (and, for the clock master, it publishes no mission status)."""
-        self.outputs[name] = outputs
+        """A service's first step lists its outputs: stop waiting for it if we consume none of
+        them (and, for the clock master, it publishes no mission status)."""
         status = self.service.name == self.clock and topics.STATUS in outputs
         consumed = any(wants(self.service.inputs, t) for t in outputs)
         if name != self.clock and not status and not consumed:
             self.listen = self.listen - {name}
-            self._done_subs.pop(name).undeclare()
+            self._step_subs.pop(name).undeclare()
 
     def _done(self, name: str, tick: int) -> dict[str, Any]:
         while (name, tick) not in self.dones:
@@ -604,7 +630,9 @@ class _Worker:
             end = self._await_tick(k)
             if end is not None:
                 if me == self.clock:
-                    self.done_pub.put(encode_done(me, k, dict(self.sequencer.counts), end=end))
+                    done = encode_done(me, k, dict(self.sequencer.counts), end=end)
+                    _put(self.step_pub, *encode_step(done, []))
+                    self.done_pub.put(done)
                 elif self.flushes:
                     self._step(k, (k - 1) * self.ctx.config.run.tick_ns, flush=True)
                 break
@@ -626,21 +654,28 @@ class _Worker:
             self.done_pub.put(encode_done(me, k, dict(self.sequencer.counts),
                                           error=msg.strip().splitlines()[-1]))
             raise
-        by_topic: dict[str, list[Envelope]] = {}
-        status = None
-        for env in self.sequencer.stamp(outs):
-            by_topic.setdefault(env.topic, []).append(env)
-            if env.topic == topics.STATUS:
-                status = env.decode().terminal
-        for topic, envs in by_topic.items():
-            payload, attachment = encode_batch(envs)
-            self.pubs[topic].put(payload, attachment=attachment)
-        if me == self.clock:
-            self.last_status = status
+        envs = self.sequencer.stamp(outs)
         flags: dict[str, Any] = {"flush": True} if flush else {}
-        if status is not None:
-            flags["status"] = status
-        self.done_pub.put(encode_done(me, k, dict(self.sequencer.counts), **flags))
+        statuses = [e for e in envs if e.topic == topics.STATUS]
+        if statuses:
+            flags["status"] = statuses[-1].decode().terminal
+            flags["statuses"] = [[e.stamp_ns, e.seq, base64.b64encode(e.payload).decode()]
+                                 for e in statuses]
+        if me == self.clock:
+            self.last_status = flags.get("status")
+        done = encode_done(me, k, dict(self.sequencer.counts), **flags)
+        if self.publishes:
+            _put(self.step_pub, *encode_step(done, envs))
+        self.tick = k
+        if self.reports or k == 0 or flush:
+            self.done_pub.put(done)
+        by_topic: dict[str, list[Envelope]] = {}
+        for env in envs:
+            by_topic.setdefault(env.topic, []).append(env)
+        for topic, batch in by_topic.items():
+            pub = self.pubs[topic]
+            if pub.matching_status.matching:
+                _put(pub, *encode_batch(batch))
 
 
 def service_main(argv: Sequence[str]) -> int:

@@ -4,6 +4,7 @@ runner and across them; a different seed does not."""
 from __future__ import annotations
 
 import threading
+import time
 
 import psutil
 import pytest
@@ -116,3 +117,32 @@ def test_a_stalled_service_stops_the_zenoh_run_naming_it(tmp_path):
     with pytest.raises(RunError, match=r"run stalled: no progress for 3 s while waiting for "
                                        r"services toy-controller$"):
         toy_run("zenoh", tmp_path / "r.mcap", cfg, on_tick=on_tick)
+
+
+def test_an_observer_outside_the_run_hears_every_data_topic(tmp_path):
+    """Inside a Zenoh run a step travels as one sample to its consumers; whoever subscribes to
+    the data topics' own keys (`vmnav record`, a bridge) still gets every message on them."""
+    from vmnav.shared.bus import decode_batch
+    from vmnav.shared.zenoh_runner import free_port, open_session, session_config
+
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    router = open_session(session_config("router", [endpoint]))
+    seen: list[tuple[str, str]] = []
+    prefix = len("vmnav/observed-run/")
+
+    def on_sample(s):
+        topic = str(s.key_expr)[prefix:]
+        for env in decode_batch(topic, s.payload.to_bytes(), s.attachment.to_bytes()):
+            seen.append((env.publisher, env.topic))
+
+    sub = router.declare_subscriber("vmnav/observed-run/**", on_sample)
+    try:
+        cfg = toy_config(sim_s=3.0).with_overrides(zenoh={"router_endpoint": endpoint})
+        launch("toy", graph("toy"), cfg, "zenoh", tmp_path / "r.mcap", run_id="observed-run")
+        time.sleep(0.5)  # the last samples on their way
+    finally:
+        sub.undeclare()
+        router.close()
+    recorded = {(c.publisher, c.topic): c.count for c in inspect(tmp_path / "r.mcap").channels}
+    observed = {pair: seen.count(pair) for pair in set(seen)}
+    assert observed == recorded and recorded[("toy-plant", "sim/truth")] > 100
