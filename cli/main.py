@@ -641,7 +641,7 @@ def service(
     """Run one service as its own process, joining run NAMESPACE over Zenoh (the launcher of a
     Zenoh run starts these itself)."""
     from vmnav.shared.wiring import spec
-    from vmnav.shared.zenoh_runner import serve
+    from vmnav.shared.zenoh_service import serve
 
     spec(name)  # an unknown service is a clear error before any network work
     raise typer.Exit(serve(name, namespace, connect or [], zenoh_config, manifest_timeout))
