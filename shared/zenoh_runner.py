@@ -1,4 +1,5 @@
-"""The Zenoh runner: one OS process per service, lockstep over Zenoh.
+"""The Zenoh runner: one OS process per service, lockstep over Zenoh. This module is the launcher
+and the protocol; a service's side is shared/zenoh_service.py.
 
 Control plane, all under the run namespace `vmnav/<run_id>/` in `@` chunks that no data
 subscription matches:
@@ -7,29 +8,34 @@ subscription matches:
 * `@live/<name>`   liveliness token of each process, declared once its subscribers exist
 * `@ready/<name>`  liveliness token declared once the process has seen every other `@live` token,
                    so every publisher knows every subscriber before the first tick
-* `@ctl/tick`      the barrier: tick time, the services that step, and how many messages each
-                   (publisher, topic) has sent so far
-* `@ctl/done/<name>` a service finished its step: its running counts (or the error it hit)
+* `@ctl/start`     the launcher saw every `@ready` token: tick 0 may begin
+* `@step/<name>`   one sample per step of a service: its outputs and its done message (the
+                   running counts per topic, and flags). These are the barrier: the services
+                   clock themselves from the steps of the services they consume (no
+                   coordinator between two ticks)
+* `@ctl/done/<name>` the done message alone, for the launcher: from every service at tick 0, then
+                   from the clock master and the mission-status publishers, at the flush, and on
+                   an error
+* `@ctl/progress/<name>` queryable of each service: the last tick it stepped (asked on a stall)
 * `@ctl/stop`      the run is over
 
-Data samples carry (stamp, seq, publisher) as their attachment. Callbacks only hand samples to a
-queue; all work happens on the process's main thread.
+The data topics' own keys (`vmnav/<run_id>/<topic>`, batches with (stamp, seq, publisher) as
+their attachment) carry a step's outputs only while something outside the run subscribes to them.
+Callbacks only hand samples to a queue; all work happens on the process's main thread.
 """
 
 from __future__ import annotations
 
+import base64
 import json
 import os
 import queue
-import signal
 import socket
+import struct
 import subprocess
 import sys
-import threading
 import time
-import traceback
-from collections import deque
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import Any
 
@@ -39,27 +45,20 @@ from vmnav.shared import topics
 from vmnav.shared.bus import (
     Counts,
     Envelope,
-    Inbox,
-    Sequencer,
-    close_service,
-    decode_batch,
-    encode_batch,
 )
-from vmnav.shared.errors import RunError, VmnavError
+from vmnav.shared.errors import RunError
 from vmnav.shared.lockstep import (
-    WATCHED,
-    Phases,
     RunResult,
     TickCallback,
-    check_outputs,
-    drive,
+    frozen_heap,
 )
+from vmnav.shared.messages import MissionStatus
 from vmnav.shared.netcheck import check_zenoh_config
-from vmnav.shared.wiring import RunContext, Schedule, build, spec
+from vmnav.shared.wiring import RunContext, Schedule, spec
 
 COORDINATOR = "coordinator"
 POLL_S = 0.2
-_BLOCK = zenoh.CongestionControl.BLOCK
+BLOCK = zenoh.CongestionControl.BLOCK
 ZENOH_RUNTIME = (
     "(app: (worker_threads: 1), acc: (worker_threads: 1), net: (worker_threads: 1),"
     " rx: (max_blocking_threads: 1), tx: (max_blocking_threads: 1))"
@@ -108,16 +107,61 @@ def open_session(cfg: zenoh.Config) -> zenoh.Session:
         raise RunError(f"cannot open a Zenoh session: {exc}") from None
 
 
-def _json_payload(sample: Any) -> dict[str, Any]:
+def json_payload(sample: Any) -> dict[str, Any]:
     return json.loads(sample.payload.to_bytes())
 
 
-def _encode_counts(counts: Counts) -> list[list[Any]]:
-    return [[p, t, n] for (p, t), n in sorted(counts.items())]
+# ---------------------------------------------------------------------------------------------
+# Done messages: the self-clocked barrier
 
 
-def _decode_counts(rows: list[list[Any]]) -> Counts:
-    return {(p, t): n for p, t, n in rows}
+def encode_done(name: str, tick: int, counts: dict[str, int], **flags: Any) -> bytes:
+    """What a service says when it finished tick `tick`: `counts` are its messages sent so far
+    per topic (every declared output, sent or not, so that the first says what it publishes).
+    Flags: `status` (whether its last mission status this tick is terminal) and `statuses` (those
+    messages: stamp, seq, base64 payload), `end` (the clock master: the run ended before this
+    tick, and why), `flush`, `error`."""
+    return json.dumps({"name": name, "tick": tick, "counts": counts, **flags}).encode()
+
+
+def encode_step(done: bytes, envs: Sequence[Envelope]) -> tuple[bytes, bytes]:
+    """`@step/<name>`: one sample per step of a service: its outputs (payloads concatenated)
+    and, as the attachment, its done message followed by each output's topic, stamp, seq and
+    length. A consumer gets the data and the barrier's counts of a step at once."""
+    items = json.dumps([[e.topic, e.stamp_ns, e.seq, len(e.payload)] for e in envs]).encode()
+    return b"".join(e.payload for e in envs), _LEN.pack(len(done)) + done + items
+
+
+def decode_step(payload: bytes, attachment: bytes) -> tuple[dict[str, Any], list[Envelope]]:
+    (n,) = _LEN.unpack_from(attachment)
+    done = json.loads(attachment[_LEN.size : _LEN.size + n])
+    publisher, pos, envs = done["name"], 0, []
+    for topic, stamp_ns, seq, length in json.loads(attachment[_LEN.size + n :]):
+        envs.append(Envelope(topic, stamp_ns, payload[pos : pos + length], publisher, seq))
+        pos += length
+    return done, envs
+
+
+_LEN = struct.Struct("<I")
+
+
+def put_sample(publisher: zenoh.Publisher, payload: bytes, attachment: bytes) -> None:
+    publisher.put(payload, attachment=attachment)
+
+
+def done_counts(done: dict[str, Any]) -> Counts:
+    return {(done["name"], t): n for t, n in done["counts"].items()}
+
+
+def queue_callback(q: queue.SimpleQueue[tuple[str, Any]],
+                   kind: str) -> zenoh.handlers.Callback[Any]:
+    """A subscriber callback that only queues the sample, run on Zenoh's own thread: the default
+    (`indirect`) starts one more Python thread per subscriber, and a context switch per sample."""
+    return zenoh.handlers.Callback(lambda s: q.put((kind, s)), indirect=False)
+
+
+def last_chunk(sample: Any) -> str:
+    return str(sample.key_expr).rsplit("/", 1)[-1]
 
 
 # ---------------------------------------------------------------------------------------------
@@ -125,8 +169,10 @@ def _decode_counts(rows: list[list[Any]]) -> Counts:
 
 
 class ZenohBackend:
-    """The coordinator's half of the barrier: publishes ticks, gathers done messages, notices
-    services that die."""
+    """The launcher's part: starts the run, then only watches it. The ticks are clocked by the
+    services themselves (shared/zenoh_service.py); the launcher follows the done messages of
+    the clock master and of the mission-status publishers to report progress and status, and
+    notices services that fail, die or stall."""
 
     def __init__(
         self,
@@ -138,53 +184,42 @@ class ZenohBackend:
         self.session, self.ctx, self.procs, self.logs = session, ctx, procs, logs
         ns = ctx.run_id
         self.events: queue.SimpleQueue[tuple[str, Any]] = queue.SimpleQueue()
-        self._tick = session.declare_publisher(
-            topics.control_key(ns, "ctl/tick"), congestion_control=_BLOCK, express=True
+        self._start = session.declare_publisher(
+            topics.control_key(ns, "ctl/start"), congestion_control=BLOCK, express=True
         )
         self._stop = session.declare_publisher(
-            topics.control_key(ns, "ctl/stop"), congestion_control=_BLOCK, express=True
+            topics.control_key(ns, "ctl/stop"), congestion_control=BLOCK, express=True
         )
+        live = session.liveliness()
         self._keep = [
-            session.declare_subscriber(
-                topics.control_key(ns, "ctl/done/*"), lambda s: self.events.put(("done", s))
-            ),
-            session.liveliness().declare_subscriber(
-                topics.control_key(ns, "live/*"), lambda s: self.events.put(("live", s)),
-                history=True,
-            ),
-            session.liveliness().declare_subscriber(
-                topics.control_key(ns, "ready/*"), lambda s: self.events.put(("ready", s)),
-                history=True,
-            ),
+            session.declare_subscriber(topics.control_key(ns, "ctl/done/*"),
+                                       queue_callback(self.events, "done")),
+            live.declare_subscriber(topics.control_key(ns, "live/*"),
+                                    queue_callback(self.events, "live"), history=True),
+            live.declare_subscriber(topics.control_key(ns, "ready/*"),
+                                    queue_callback(self.events, "ready"), history=True),
         ]
-        self._keep += [
-            session.declare_subscriber(
-                topics.key(ns, t), lambda s, t=t: self.events.put(("data", (t, s)))
-            )
-            for t in WATCHED
-        ]
-        self._token = session.liveliness().declare_token(topics.control_key(ns, "live/" +
-                                                                           COORDINATOR))
-        self.watch = Inbox(COORDINATOR, WATCHED)
-        self.sinks = {n for n in ctx.services if spec(n).sink}
-        self.tick_no = 0
-        self.counts: Counts = {}
+        self._token = live.declare_token(topics.control_key(ns, "live/" + COORDINATOR))
+        self.schedule = Schedule.of(ctx.services)
+        self.clock = self.schedule.phases[0][0]
+        self.dones: dict[tuple[str, int], dict[str, Any]] = {}
         self.live: set[str] = set()
         self.ready: set[str] = set()
         self.t_ns = 0
+        self.deadline = 0.0
 
     # -- events
 
-    def _handle(self, kind: str, item: Any) -> dict[str, Any] | None:
-        if kind == "data":
-            topic, s = item
-            att = s.attachment.to_bytes() if s.attachment is not None else b""
-            for env in decode_batch(topic, s.payload.to_bytes(), att):
-                self.watch.put(env)
-            return None
+    def _handle(self, kind: str, item: Any) -> None:
         if kind == "done":
-            return _json_payload(item)
-        name = str(item.key_expr).rsplit("/", 1)[-1]
+            done = json_payload(item)
+            if done.get("error"):
+                t = done["tick"] * self.ctx.config.run.tick_ns / 1e9
+                raise RunError(f"service {done['name']} failed at t={t:.1f} s: {done['error']}")
+            self.dones[(done["name"], done["tick"])] = done
+            self.deadline = time.monotonic() + self.ctx.config.run.stall_timeout_s
+            return
+        name = last_chunk(item)
         group = self.live if kind == "live" else self.ready
         if item.kind == zenoh.SampleKind.PUT:
             group.add(name)
@@ -192,7 +227,6 @@ class ZenohBackend:
             group.discard(name)
             if kind == "live" and name in self.ctx.services:
                 raise RunError(self._death_message(name))
-        return None
 
     def _death_message(self, name: str) -> str:
         proc = self.procs.get(name)
@@ -217,74 +251,90 @@ class ZenohBackend:
             if proc.poll() is not None:
                 raise RunError(self._death_message(name))
 
-    def _next(self, deadline: float, waiting_for: str) -> tuple[str, Any]:
-        while True:
+    def _behind(self) -> str:
+        """Whom a stalled run waits for: services that do not answer (frozen, or stuck in a
+        step), else those furthest behind (the clock master when all are level: it steps
+        first). Asked only when the run stalled."""
+        ticks: dict[str, int] = {}
+        key = topics.control_key(self.ctx.run_id, "ctl/progress/*")
+        for reply in self.session.get(key, target=zenoh.QueryTarget.ALL, timeout=2.0):
+            if reply.ok is not None:
+                answer = json.loads(reply.ok.payload.to_bytes())
+                ticks[answer["name"]] = answer["tick"]
+        silent = [n for n in self.ctx.services if n not in ticks]
+        working = {n: k for n, k in ticks.items() if not spec(n).sink}
+        if silent or not working:
+            names = silent
+        else:
+            low = min(working.values())
+            names = [n for n, k in working.items() if k == low]
+            names = names if len(names) < len(working) else [self.clock]
+        return "services " + ", ".join(names)
+
+    def _wait(self, until: Callable[[], bool], waiting_for: Callable[[], str],
+              stalled: Callable[[], str] | None = None) -> None:
+        """Handle events until `until()`; past the deadline, a run that made no progress stops
+        with a message naming what it waited for."""
+        while not until():
             try:
-                return self.events.get(timeout=POLL_S)
+                self._handle(*self.events.get(timeout=POLL_S))
             except queue.Empty:
                 self._check_procs()
-                if time.monotonic() > deadline:
-                    raise RunError(
+                if time.monotonic() > self.deadline:
+                    raise RunError(stalled() if stalled else (
                         f"run stalled: no progress for {self.ctx.config.run.stall_timeout_s:.0f} "
-                        f"s while waiting for {waiting_for}"
-                    ) from None
+                        f"s while waiting for {waiting_for()}")) from None
 
     def wait_ready(self) -> None:
-        deadline = time.monotonic() + self.ctx.config.run.startup_timeout_s
+        limit = self.ctx.config.run.startup_timeout_s
+        self.deadline = time.monotonic() + limit
         want = set(self.ctx.services)
-        while not want <= self.ready:
-            try:
-                kind, item = self.events.get(timeout=POLL_S)
-            except queue.Empty:
-                self._check_procs()
-                if time.monotonic() > deadline:
-                    missing = ", ".join(sorted(want - self.ready))
-                    raise RunError(
-                        f"services did not come up within "
-                        f"{self.ctx.config.run.startup_timeout_s:.0f} s: {missing}"
-                    ) from None
-                continue
-            self._handle(kind, item)
+        self._wait(lambda: want <= self.ready, str, lambda: (
+            f"services did not come up within {limit:.0f} s: "
+            + ", ".join(sorted(want - self.ready))))
 
-    # -- the barrier
+    # -- watching the self-clocked run
 
-    def step_tick(self, phases: Phases, t_ns: int) -> list[Envelope]:
-        """One tick: a single broadcast carries the counts so far; each later phase starts when
-        it holds the done messages (and so the counts) of the phases before it, without a round
-        trip through the coordinator."""
-        self.t_ns = t_ns
-        self.tick_no += 1  # the flush repeats the last tick's time: ticks are told apart by number
-        tick = {"tick": self.tick_no, "t_ns": t_ns, "phases": [list(p) for p in phases],
-                "expect": _encode_counts(self.counts)}
-        self._tick.put(json.dumps(tick).encode())
-        pending = {name for names in phases for name in names}
-        if len(phases) > 1:
-            # services that publish nothing (the recorder) never hold up a tick: their inboxes
-            # are fixed by the counts all the same; the final flush waits for them
-            pending -= self.sinks
-        stall = self.ctx.config.run.stall_timeout_s
-        deadline = time.monotonic() + stall
-        while pending:
-            kind, item = self._next(deadline, "services " + ", ".join(sorted(pending)))
-            done = self._handle(kind, item)
-            if done is None or done["tick"] != self.tick_no or done["name"] not in pending:
-                continue
-            if done.get("error"):
-                raise RunError(
-                    f"service {done['name']} failed at t={t_ns / 1e9:.1f} s: {done['error']}"
-                )
-            pending.discard(done["name"])
-            self.counts.update(_decode_counts(done["counts"]))
-            deadline = time.monotonic() + stall
-        while self.watch.missing(self.counts):
-            self._handle(*self._next(deadline, "mission status"))
-        return self.watch.take(self.counts)
+    def run(self, on_tick: TickCallback | None = None) -> RunResult:
+        """Start the ticks and follow them to the end. Every service reports its first tick
+        (with its outputs); after that only the clock master and the services that publish
+        the mission status report each tick, and the clock master's report says when the run
+        ended."""
+        tick_ns = self.ctx.config.run.tick_ns
+        status: MissionStatus | None = None
+        reporters: list[str] = list(self.ctx.services)  # at tick 0: everybody
+        self.deadline = time.monotonic() + self.ctx.config.run.stall_timeout_s
+        self._start.put(b"{}")
+        k = 0
+        try:
+            while True:
+                self._wait(lambda k=k: (self.clock, k) in self.dones, self._behind)
+                end = self.dones[(self.clock, k)].get("end")
+                if end:
+                    break
+                self.t_ns = k * tick_ns
+                self._wait(lambda k=k, r=reporters: all((n, k) in self.dones for n in r),
+                           self._behind)
+                dones = [self.dones.pop((n, k)) for n in reporters]
+                statuses = sorted((stamp, d["name"], seq, payload) for d in dones
+                                  for stamp, seq, payload in d.get("statuses", ()))
+                if statuses:
+                    status = MissionStatus.decode(base64.b64decode(statuses[-1][3]))
+                if k == 0:
+                    reporters = [d["name"] for d in dones
+                                 if d["name"] == self.clock or topics.STATUS in d["counts"]]
+                if on_tick is not None:
+                    on_tick(self.t_ns, status)
+                k += 1
+        except KeyboardInterrupt:
+            return RunResult(self.t_ns, k, status, "interrupted")
+        flush = self.schedule.flush
+        self._wait(lambda: all((n, k) in self.dones for n in flush),
+                   lambda: "the flush of " + ", ".join(flush))
+        return RunResult(self.t_ns, k, status, end)
 
     def stop(self) -> None:
         self._stop.put(b"{}")
-
-    def close(self) -> None:
-        pass
 
 
 def run_zenoh(
@@ -329,9 +379,8 @@ def run_zenoh(
                 logs[name] = log_dir / f"{name}.log"
                 procs[name] = _spawn(name, ctx, endpoint, logs[name])
         backend.wait_ready()
-        schedule = Schedule.of(ctx.services)
-        return drive(backend, schedule, ctx.config.run.tick_ns,
-                     round(ctx.config.run.max_sim_time_s * 1e9), on_tick)
+        with frozen_heap():
+            return backend.run(on_tick)
     finally:
         if backend is not None:
             backend.stop()
@@ -341,8 +390,9 @@ def run_zenoh(
 
 
 def _spawn(name: str, ctx: RunContext, endpoint: str, log: Path) -> subprocess.Popen[bytes]:
-    cmd = [sys.executable, "-m", "vmnav.cli", "service", name, "--namespace", ctx.run_id,
-           "--connect", endpoint]
+    # `vmnav service` without the CLI's own imports (typer, rich): half a second less per process
+    cmd = [sys.executable, "-m", "vmnav.shared.zenoh_service", "service", name, "--namespace",
+           ctx.run_id, "--connect", endpoint]
     if ctx.config.zenoh.config_file:
         cmd += ["--zenoh-config", str(ctx.config.zenoh.config_file)]
     env = dict(os.environ)
@@ -369,184 +419,3 @@ def _reap(procs: dict[str, subprocess.Popen[bytes]], timeout_s: float = 30.0) ->
         except subprocess.TimeoutExpired:
             proc.kill()
             proc.wait()
-
-
-# ---------------------------------------------------------------------------------------------
-# Service side: `vmnav service NAME`
-
-
-class _Stop(Exception):
-    pass
-
-
-def fetch_manifest(session: zenoh.Session, namespace: str, timeout_s: float) -> RunContext:
-    deadline = time.monotonic() + timeout_s
-    key = topics.control_key(namespace, "ctl/manifest")
-    while time.monotonic() < deadline:
-        for reply in session.get(key, timeout=1.0):
-            if reply.ok is not None:
-                return RunContext.from_json(reply.ok.payload.to_bytes())
-        time.sleep(0.1)
-    raise RunError(
-        f"no run {namespace!r} answered within {timeout_s:.0f} s: is its launcher running and "
-        "reachable through the Zenoh config?"
-    )
-
-
-def serve(
-    name: str,
-    namespace: str,
-    connect: Sequence[str] = (),
-    config_file: Path | None = None,
-    manifest_timeout_s: float = 60.0,
-) -> int:
-    """Run one service of run `namespace` until the run stops. Returns the exit code."""
-    stop_flag = threading.Event()
-
-    def on_signal(signum: int, _frame: Any) -> None:
-        stop_flag.set()
-
-    signal.signal(signal.SIGTERM, on_signal)
-    signal.signal(signal.SIGINT, on_signal)
-
-    session = open_session(session_config("peer", ["tcp/127.0.0.1:0"], connect, config_file))
-    service = None
-    try:
-        ctx = fetch_manifest(session, namespace, manifest_timeout_s)
-        if name not in ctx.services:
-            raise RunError(f"run {namespace!r} has no service {name!r} (it has "
-                           f"{', '.join(ctx.services)})")
-        service = build(name, ctx)
-        _Worker(session, ctx, service, stop_flag).loop()
-        return 0
-    except _Stop:
-        return 0
-    finally:
-        if service is not None:
-            close_service(service)
-        session.close()
-
-
-def _earlier_services(ctx: RunContext, name: str) -> list[str]:
-    """Services of the phases before `name`'s: their done messages start `name`'s step."""
-    phases = Schedule.of(ctx.services).phases
-    mine = next((i for i, names in enumerate(phases) if name in names), 0)
-    return [n for names in phases[:mine] for n in names]
-
-
-class _Worker:
-    def __init__(self, session: zenoh.Session, ctx: RunContext, service: Any,
-                 stop_flag: threading.Event) -> None:
-        self.session, self.ctx, self.service, self.stop_flag = session, ctx, service, stop_flag
-        ns = ctx.run_id
-        self.q: queue.SimpleQueue[tuple[str, Any]] = queue.SimpleQueue()
-        self.inbox = Inbox(service.name, service.inputs)
-        self.sequencer = Sequencer(service.name)
-        prefix = f"vmnav/{ns}/"
-        self._subs = [
-            session.declare_subscriber(topics.key(ns, pattern), lambda s: self.q.put(("data", s)))
-            for pattern in service.inputs
-        ]
-        self._subs += [
-            session.declare_subscriber(topics.control_key(ns, "ctl/tick"),
-                                       lambda s: self.q.put(("tick", s))),
-            session.declare_subscriber(topics.control_key(ns, "ctl/stop"),
-                                       lambda s: self.q.put(("stop", s))),
-            *[session.declare_subscriber(topics.control_key(ns, f"ctl/done/{name}"),
-                                         lambda s: self.q.put(("done", s)))
-              for name in _earlier_services(ctx, service.name)],
-            session.liveliness().declare_subscriber(
-                topics.control_key(ns, "live/*"), lambda s: self.q.put(("live", s)), history=True
-            ),
-        ]
-        self.prefix_len = len(prefix)
-        self.pubs = {
-            t: session.declare_publisher(
-                topics.key(ns, t), congestion_control=_BLOCK, express=True
-            )
-            for t in service.outputs
-        }
-        self.done_pub = session.declare_publisher(
-            topics.control_key(ns, f"ctl/done/{service.name}"),
-            congestion_control=_BLOCK, express=True,
-        )
-        self.dones: dict[tuple[str, int], dict[str, Any]] = {}
-        self.ticks: deque[dict[str, Any]] = deque()
-        self.live: set[str] = set()
-        self._tokens = [session.liveliness().declare_token(
-            topics.control_key(ns, f"live/{service.name}"))]
-        self.ready = False
-
-    def _get(self) -> tuple[str, Any]:
-        while True:
-            if self.stop_flag.is_set():
-                raise _Stop
-            try:
-                return self.q.get(timeout=POLL_S)
-            except queue.Empty:
-                continue
-
-    def _handle(self, kind: str, s: Any) -> None:
-        if kind == "data":
-            topic = str(s.key_expr)[self.prefix_len :]
-            att = s.attachment.to_bytes() if s.attachment is not None else b""
-            for env in decode_batch(topic, s.payload.to_bytes(), att):
-                if self.inbox.accepts(env.topic, env.publisher):
-                    self.inbox.put(env)
-        elif kind == "live":
-            peer = str(s.key_expr).rsplit("/", 1)[-1]
-            if s.kind == zenoh.SampleKind.PUT:
-                self.live.add(peer)
-                want = set(self.ctx.services) | {COORDINATOR}
-                if not self.ready and want <= self.live:
-                    # every peer's subscriptions reached us before its token: safe to publish
-                    self._tokens.append(self.session.liveliness().declare_token(
-                        topics.control_key(self.ctx.run_id, f"ready/{self.service.name}")))
-                    self.ready = True
-            elif peer == COORDINATOR:
-                raise RunError("the run's launcher went away")
-        elif kind == "stop":
-            raise _Stop
-        elif kind == "tick":  # kept in order: a tick may arrive while an earlier one waits
-            self.ticks.append(_json_payload(s))
-        elif kind == "done":
-            done = _json_payload(s)
-            self.dones[(done["name"], done["tick"])] = done
-
-    def loop(self) -> None:
-        while True:
-            while not self.ticks:
-                self._handle(*self._get())
-            tick = self.ticks.popleft()
-            t_ns, phases, number = tick["t_ns"], tick["phases"], tick["tick"]
-            mine = [i for i, names in enumerate(phases) if self.service.name in names]
-            if not mine:
-                continue
-            expected = _decode_counts(tick["expect"])
-            for earlier in phases[: mine[0]]:  # the phases before ours, this same tick
-                for name in earlier:
-                    while (name, number) not in self.dones:
-                        self._handle(*self._get())
-                    expected.update(_decode_counts(self.dones.pop((name, number))["counts"]))
-            while self.inbox.missing(expected):
-                self._handle(*self._get())
-            t_ns = tick["t_ns"]
-            try:
-                outs = self.service.step(t_ns, self.inbox.take(expected))
-                check_outputs(self.service, t_ns, outs)
-            except Exception as exc:
-                msg = str(exc) if isinstance(exc, VmnavError) else traceback.format_exc(limit=6)
-                print(msg, file=sys.stderr, flush=True)
-                self.done_pub.put(json.dumps({"name": self.service.name, "t_ns": t_ns,
-                                              "tick": number,
-                                              "error": msg.strip().splitlines()[-1]}).encode())
-                raise
-            by_topic: dict[str, list[Envelope]] = {}
-            for env in self.sequencer.stamp(outs):
-                by_topic.setdefault(env.topic, []).append(env)
-            for topic, envs in by_topic.items():
-                payload, attachment = encode_batch(envs)
-                self.pubs[topic].put(payload, attachment=attachment)
-            done = {"name": self.service.name, "t_ns": t_ns, "tick": number,
-                    "counts": [[self.service.name, t, n] for t, n in self.sequencer.counts.items()]}
-            self.done_pub.put(json.dumps(done).encode())
