@@ -99,9 +99,6 @@ class Grid:
         return [Trial(env_name(e), g, p, s, ps) for e, ps, g, s, p in
                 product(self.envs, self.prior_seeds, self.goals, self.seeds, self.planners)]
 
-    def priors(self) -> list[tuple[str, int]]:
-        return [(env_name(e), ps) for e in self.envs for ps in self.prior_seeds]
-
 
 def env_name(env: str) -> str:
     """The name rows use for an env: a built-in name, or a world file's stem."""
