@@ -16,6 +16,7 @@ import typer
 from rich.console import Console
 from rich.table import Table
 
+from vmnav.cli.experiment import experiment_app
 from vmnav.shared import __version__
 from vmnav.shared.errors import VmnavError
 
@@ -29,8 +30,6 @@ app = typer.Typer(
 )
 bench_app = typer.Typer(help="Benchmarks: medians over repeated runs.", no_args_is_help=True)
 app.add_typer(bench_app, name="bench", rich_help_panel="Measure")
-from vmnav.cli.experiment import experiment_app  # noqa: E402
-
 app.add_typer(experiment_app, name="experiment", rich_help_panel="Run")
 
 console = Console(stderr=True)
