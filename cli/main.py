@@ -17,6 +17,7 @@ from rich import box
 from rich.console import Console
 from rich.table import Table
 
+from vmnav.cli.experiment import experiment_app
 from vmnav.cli.live import FoxgloveOpt
 from vmnav.shared import __version__
 from vmnav.shared.errors import VmnavError
@@ -31,8 +32,6 @@ app = typer.Typer(
 )
 bench_app = typer.Typer(help="Benchmarks: medians over repeated runs.", no_args_is_help=True)
 app.add_typer(bench_app, name="bench", rich_help_panel="Measure")
-from vmnav.cli.experiment import experiment_app  # noqa: E402
-
 app.add_typer(experiment_app, name="experiment", rich_help_panel="Run")
 
 console = Console(stderr=True)

@@ -142,7 +142,9 @@ def test_a_watched_run_has_the_digest_of_an_unwatched_one(watched_run):
 
 def _one_line_error(proc: subprocess.CompletedProcess) -> str:
     assert proc.returncode == 1, proc.stderr
-    lines = proc.stderr.strip().splitlines()
+    # the paths a command will write are announced first; the failure is one line
+    lines = [ln for ln in proc.stderr.strip().splitlines()
+             if ln.strip() and not ln.startswith("will write ")]
     assert len(lines) == 1 and lines[0].startswith("error:"), proc.stderr
     assert "Traceback" not in proc.stderr
     return lines[0]
