@@ -47,19 +47,20 @@ def run(
     prior_seeds: Annotated[str, typer.Option(help="comma-separated exploration seeds; each is "
                                              "explored once, in a task of its own")] = "0",
     scheduler: Annotated[str | None, typer.Option(help="an existing Dask scheduler, e.g. "
-                                                  "tcp://HOST:8786 [default: a LocalCluster]")]
+                                                  "tcp://HOST:8786 \\[default: a LocalCluster]")]
     = None,
     connect_timeout: Annotated[float, typer.Option(min=0.1, help="seconds to reach --scheduler "
                                                    "and for its first worker")] = 10.0,
     workers: Annotated[int | None, typer.Option(min=1, help="LocalCluster workers, one "
-                                                "thread each [default: one per core]")] = None,
+                                                "thread each \\[default: one per core]")] = None,
     record: Annotated[bool, typer.Option(help="keep each trial's MCAP in OUT_DIR/recordings")]
     = False,
     max_sim_time: Annotated[float, typer.Option(min=1.0, help="simulated seconds per mission "
                                                 "at most")] = 1800.0,
     explore_sim_time: Annotated[float, typer.Option(min=1.0, help="simulated seconds per "
                                                     "exploration at most")] = 3600.0,
-    config: Annotated[Path | None, typer.Option(help="TOML or JSON config for every run")]
+    config: Annotated[Path | None, typer.Option(help="TOML or JSON config for every run "
+                                                "\\[default: none, the built-in defaults]")]
     = None,
     retry_errors: Annotated[bool, typer.Option(help="run again the trials whose row is an "
                                                "error (not a failed mission)")] = False,
@@ -152,7 +153,7 @@ def run(
 def report(
     out_dir: OutDirArg,
     out: Annotated[Path | None, typer.Option("--out", help="where the figures and tables go "
-                                             "[default: OUT_DIR/report]")] = None,
+                                             "\\[default: OUT_DIR/report]")] = None,
 ) -> None:
     """Draw an experiment from its tables alone: uncertainty and position error against
     distance per env and goal, the virtual maps with start and goals (PNG and SVG), Table I

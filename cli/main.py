@@ -992,11 +992,11 @@ def bench_mission(
     world: Annotated[str, typer.Option(callback=_check_world, help="the world of the mission")]
     = "marina",
     goal: Annotated[int, typer.Option(min=1, max=3, help="the world's goal 1, 2 or 3")] = 1,
-    prior: Annotated[Path | None, typer.Option(help="the prior exploration [default: recordings/"
-                                               "explore-<world>-0.mcap, explored first when "
-                                               "missing]")] = None,
-    runners: Annotated[list[str] | None, typer.Option("--runner", help="zenoh and/or inproc "
-                                                      "[default: both]")] = None,
+    prior: Annotated[Path | None, typer.Option(help="the prior exploration"
+                                               + _dflt("explore-WORLD-0.mcap in recordings/, "
+                                                       "explored first when missing"))] = None,
+    runners: Annotated[list[str] | None, typer.Option("--runner", help="zenoh and/or inproc"
+                                                      + _dflt("both"))] = None,
     repeats: Annotated[int, typer.Option(min=1, help="repeated missions per runner")] = 3,
     max_sim_time: MaxSimOpt = 1800.0,
     json_out: Annotated[bool, typer.Option("--json", help="print JSON")] = False,
