@@ -175,6 +175,8 @@ def worlds(
         rows.append({"name": name, "size_m": list(w.size_m),
                      "start": [w.start.x_m, w.start.y_m, w.start.yaw_deg],
                      "goals": [list(g) for g in w.goals], "structures": len(w.structures),
+                     "explore_m": round(w.explore_length_m, 1),
+                     "tradeoff": w.tradeoff.model_dump() if w.tradeoff else None,
                      "description": w.description})
     if json_out:
         print(json.dumps(rows))

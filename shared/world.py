@@ -1,33 +1,15 @@
 """Environments: the structures of a world, its start, its numbered goals and its exploration route.
 
-A world is a TOML file (the built-in ones are in `shared/worlds/`; a user's is any path):
-
-    name = "marina"
-    bounds_m = [0, 0, 300, 200]          # x_min, y_min, x_max, y_max in `map` (ENU, metres)
-    start = { x_m = 95, y_m = 70, yaw_deg = 0 }
-    goals = [[280, 180], [250, 100], [200, 190]]   # goal 1, 2, 3
-    goal_tolerance_m = 3.0
-    explore = [[95, 70], [120, 55], ...]           # the teleoperated exploration route
-
-    [[structures]]                       # a solid polygon (seawall, pier, hull, island)
-    name = "seawall"
-    kind = "polygon"
-    points = [[0, 0], [5, 0], [5, 200], [0, 200]]
-
-    [[structures]]                       # a vertical cylinder (fish pen, buoy, mooring)
-    kind = "circle"
-    center = [125, 75]
-    radius_m = 12.5
-
-    [[structures]]                       # a straight row of piles
-    kind = "piles"
-    start = [100, 72]
-    end = [250, 72]
-    spacing_m = 8.0
-    radius_m = 0.6
+A world is a TOML file (the built-in ones are in `shared/worlds/`; a user's is any path); the
+README's "The world file format" has a complete example. Top-level keys: `name`, `description`,
+`bounds_m`, `start`, `goals`, `goal_tolerance_m`, `explore`; an optional `[tradeoff]` table (the
+figures `shared/tradeoff.py` computes, stated per goal); one `[[structures]]` table per structure,
+of kind `polygon` (points), `circle` (center, radius_m), `piles` (a straight row: start, end,
+spacing_m, radius_m) or `bents` (a trestle: a row of piles across a polyline axis every
+bent_spacing_m). Coordinates are `map` (ENU) metres; yaw is counter-clockwise from +x, degrees.
 
 A file that does not parse, or whose values are wrong, gets a `WorldError` that names the file,
-the line and the field.
+the line and the field; a top-level key written below a table is said to belong at the top level.
 """
 
 from __future__ import annotations
@@ -178,6 +160,10 @@ class World(_Model):
             if not (x0 <= x <= x1 and y0 <= y <= y1):
                 raise ValueError(f"{what} ({x}, {y}) lies outside bounds_m {list(self.bounds_m)}")
         return self
+
+    @property
+    def explore_length_m(self) -> float:
+        return float(sum(math.dist(a, b) for a, b in zip(self.explore, self.explore[1:])))
 
     @property
     def size_m(self) -> tuple[float, float]:

@@ -223,6 +223,9 @@ def test_worlds_command_lists_start_goals_and_size():
     rows = json.loads(run_cli("worlds", "--json", check=True).stdout)
     marina = next(r for r in rows if r["name"] == "marina")
     assert marina["size_m"] == list(load_world("marina").size_m) and len(marina["goals"]) == 3
+    assert marina["tradeoff"]["ratio"] == list(load_world("marina").tradeoff.ratio)
+    assert marina["explore_m"] == pytest.approx(LineString(load_world("marina").explore).length,
+                                                abs=0.1)
     assert "bridge-tunnel" in run_cli("worlds", check=True).stdout
 
 
