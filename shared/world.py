@@ -18,6 +18,7 @@ import math
 import re
 import tomllib
 from functools import cache
+from itertools import pairwise
 from pathlib import Path
 from typing import Annotated, Any, Literal
 
@@ -163,7 +164,7 @@ class World(_Model):
 
     @property
     def explore_length_m(self) -> float:
-        return float(sum(math.dist(a, b) for a, b in zip(self.explore, self.explore[1:])))
+        return float(sum(math.dist(a, b) for a, b in pairwise(self.explore)))
 
     @property
     def size_m(self) -> tuple[float, float]:
