@@ -223,9 +223,11 @@ def load_world(name_or_path: str) -> World:
         field = ".".join(str(p) if isinstance(p, str) else f"[{p}]" for p in loc)
         field = field.replace(".[", "[")
         msg = err["msg"].removeprefix("Value error, ")
+        named = re.match(r"[a-z_]+", msg) if err["type"] == "value_error" else None
         if not loc:  # a whole-world check: its message starts with the field it is about
-            named = re.match(r"[a-z_]+", msg)
             loc = [named.group(0)] if named else []
+        elif named and len(loc) == 1:  # a whole-table check, likewise
+            loc = [*loc, named.group(0)]
         elif err["type"] == "extra_forbidden" and len(loc) >= 2 and loc[-1] in World.model_fields:
             table = "[[structures]]" if loc[0] == "structures" else f"[{loc[0]}]"
             msg = (f"{loc[-1]} belongs at the top level, above the first table: below a {table} "

@@ -113,6 +113,10 @@ def test_the_exploration_route_is_safe_sees_everything_and_revisits(name):
     clearance = load_config().planner.clearance_m
     for xy in [(world.start.x_m, world.start.y_m), *world.goals]:
         assert union.distance(Point(xy)) > clearance + world.goal_tolerance_m
+    first = math.atan2(world.explore[1][1] - world.explore[0][1],
+                       world.explore[1][0] - world.explore[0][0])
+    assert abs(math.remainder(first - world.start.yaw_rad, math.tau)) < math.radians(30)
+    assert world.explore[0] == (world.start.x_m, world.start.y_m)
     # the same places seen again in the same heading all along the route, not only at its end
     assert revisited_share(route) >= 0.8
 
@@ -187,6 +191,17 @@ def test_a_top_level_key_below_a_table_is_said_to_belong_at_the_top_level(tmp_pa
     path.write_text(text.replace("[[structures]]", "[tradeoff]\nexplore = [[1, 1], [2, 2]]\n\n"
                                  "[[structures]]", 1))
     with pytest.raises(WorldError, match=r"line 11: tradeoff.explore: explore belongs at the top"):
+        load_world(str(path))
+
+
+def test_a_tradeoff_table_that_contradicts_itself_is_named(tmp_path):
+    path = tmp_path / "t.toml"
+    table = ("[tradeoff]\nsonar_range_m = 30\nclearance_m = 3\nshortest_m = [100, 100, 100]\n"
+             "open_water_share = [0.5, 0.5, 0.5]\nfollowing_m = [120, 130, 140]\n"
+             "ratio = [1.2, 1.3, 1.5]\n\n")
+    path.write_text(POOL.read_text().replace("[[structures]]", table + "[[structures]]", 1))
+    line = path.read_text().splitlines().index("ratio = [1.2, 1.3, 1.5]") + 1
+    with pytest.raises(WorldError, match=rf"line {line}: tradeoff: ratio\[2\] must be following_m"):
         load_world(str(path))
 
 
