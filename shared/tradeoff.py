@@ -18,7 +18,8 @@ weighted by its Euclidean length), found with Dijkstra (scipy.sparse.csgraph):
 * the **following route** is the shortest path over band cells only, and the **ratio** is its
   length over the shortest path's.
 
-The start and the goals must be free and within sonar range of a structure (an operator launches
+A grid path is at most about 3 % longer than the straight line it stands for (16-connected moves
+leave headings no more than 13 deg from one of theirs). The start and the goals must be free and within sonar range of a structure (an operator launches
 from, and goes to, something); otherwise `TradeoffError` says which.
 """
 

@@ -112,7 +112,8 @@ def test_the_exploration_route_is_safe_sees_everything_and_revisits(name):
         assert min(shape.distance(route) for shape in one.shapes()) < 25.0, s.name
     clearance = load_config().planner.clearance_m
     for xy in [(world.start.x_m, world.start.y_m), *world.goals]:
-        assert union.distance(Point(xy)) > clearance + world.goal_tolerance_m
+        # clear of structures, yet at one: an operator launches from, and goes to, something
+        assert clearance + world.goal_tolerance_m < union.distance(Point(xy)) <= 20.0, xy
     first = math.atan2(world.explore[1][1] - world.explore[0][1],
                        world.explore[1][0] - world.explore[0][0])
     assert abs(math.remainder(first - world.start.yaw_rad, math.tau)) < math.radians(30)
