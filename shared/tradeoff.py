@@ -19,8 +19,9 @@ weighted by its Euclidean length), found with Dijkstra (scipy.sparse.csgraph):
   length over the shortest path's.
 
 A grid path is at most about 3 % longer than the straight line it stands for (16-connected moves
-leave headings no more than 13 deg from one of theirs). The start and the goals must be free and within sonar range of a structure (an operator launches
-from, and goes to, something); otherwise `TradeoffError` says which.
+leave no heading more than 13 deg from one of theirs). The start and the goals must be free and
+within sonar range of a structure (an operator launches from, and goes to, something); otherwise
+`TradeoffError` says which.
 """
 
 from __future__ import annotations
