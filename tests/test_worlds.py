@@ -112,7 +112,12 @@ def test_the_exploration_route_is_safe_sees_everything_and_revisits(name):
         assert min(shape.distance(route) for shape in one.shapes()) < 25.0, s.name
     clearance = load_config().planner.clearance_m
     for xy in [(world.start.x_m, world.start.y_m), *world.goals]:
-        assert union.distance(Point(xy)) > clearance + world.goal_tolerance_m
+        # clear of structures, yet at one: an operator launches from, and goes to, something
+        assert clearance + world.goal_tolerance_m < union.distance(Point(xy)) <= 20.0, xy
+    first = math.atan2(world.explore[1][1] - world.explore[0][1],
+                       world.explore[1][0] - world.explore[0][0])
+    assert abs(math.remainder(first - world.start.yaw_rad, math.tau)) < math.radians(30)
+    assert world.explore[0] == (world.start.x_m, world.start.y_m)
     # the same places seen again in the same heading all along the route, not only at its end
     assert revisited_share(route) >= 0.8
 
@@ -190,6 +195,17 @@ def test_a_top_level_key_below_a_table_is_said_to_belong_at_the_top_level(tmp_pa
         load_world(str(path))
 
 
+def test_a_tradeoff_table_that_contradicts_itself_is_named(tmp_path):
+    path = tmp_path / "t.toml"
+    table = ("[tradeoff]\nsonar_range_m = 30\nclearance_m = 3\nshortest_m = [100, 100, 100]\n"
+             "open_water_share = [0.5, 0.5, 0.5]\nfollowing_m = [120, 130, 140]\n"
+             "ratio = [1.2, 1.3, 1.5]\n\n")
+    path.write_text(POOL.read_text().replace("[[structures]]", table + "[[structures]]", 1))
+    line = path.read_text().splitlines().index("ratio = [1.2, 1.3, 1.5]") + 1
+    with pytest.raises(WorldError, match=rf"line {line}: tradeoff: ratio\[2\] must be following_m"):
+        load_world(str(path))
+
+
 def test_the_readme_example_loads_and_states_its_own_figures(tmp_path):
     text = README.read_text()
     section = text[text.index("### The world file format"):]
@@ -223,6 +239,9 @@ def test_worlds_command_lists_start_goals_and_size():
     rows = json.loads(run_cli("worlds", "--json", check=True).stdout)
     marina = next(r for r in rows if r["name"] == "marina")
     assert marina["size_m"] == list(load_world("marina").size_m) and len(marina["goals"]) == 3
+    assert marina["tradeoff"]["ratio"] == list(load_world("marina").tradeoff.ratio)
+    assert marina["explore_m"] == pytest.approx(LineString(load_world("marina").explore).length,
+                                                abs=0.1)
     assert "bridge-tunnel" in run_cli("worlds", check=True).stdout
 
 
