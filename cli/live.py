@@ -116,6 +116,8 @@ def watched(config: Any, runner: str, namespace: str, services: tuple[str, ...],
     check_port_free(DEFAULT_HOST, port)
     from vmnav.shared.zenoh_runner import free_port, open_session, session_config
 
+    # the viewer is there before the run: let it hear the first tick too (the goal)
+    config = config.with_overrides(zenoh={"publish_data_topics": True})
     zcfg = config.zenoh
     router = None
     if not (zcfg.router_endpoint or zcfg.config_file):

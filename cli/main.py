@@ -924,7 +924,9 @@ def recover(
     with everything up to its last complete record, and say how much was kept."""
     from vmnav.cli.live import recover_command
     from vmnav.cli.paths import Output
+    from vmnav.shared.recording import check_readable
 
+    check_readable(file)  # a missing or non-MCAP input fails before anything is announced
     out = out_file or file.with_name(file.stem + "-recovered.mcap")
     if out.resolve() == file.resolve():
         raise typer.BadParameter("the recovered file must not replace its input",

@@ -49,6 +49,11 @@ class ZenohConfig(_Section):
     listen_endpoint: str = Field(
         "tcp/127.0.0.1:0", description="where service peers listen (loopback only by default)"
     )
+    publish_data_topics: bool = Field(
+        False, description="publish every data topic on its own key from the first tick, "
+        "whether or not a subscriber outside the run has been heard of yet (a live viewer "
+        "that must not miss the goal); off: only once one has"
+    )
 
 
 class RecorderConfig(_Section):

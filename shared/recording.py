@@ -185,6 +185,11 @@ class RecordingInfo:
         }
 
 
+def check_readable(path: Path) -> None:
+    """A RecordingError unless `path` is a file that starts as an MCAP file does."""
+    _check_file(path)
+
+
 def _check_file(path: Path) -> None:
     path = Path(path)
     if not path.exists():

@@ -149,6 +149,7 @@ class _Worker:
             topics.control_key(ns, f"step/{me}"), congestion_control=BLOCK, express=True)
         self.done_pub = session.declare_publisher(
             topics.control_key(ns, f"ctl/done/{me}"), congestion_control=BLOCK, express=True)
+        self.publish_all = ctx.config.zenoh.publish_data_topics
         self.pubs = {  # the data topics, for whoever listens outside the run
             t: session.declare_publisher(topics.key(ns, t), congestion_control=BLOCK,
                                          express=True)
@@ -291,7 +292,7 @@ class _Worker:
             by_topic.setdefault(env.topic, []).append(env)
         for topic, batch in by_topic.items():
             pub = self.pubs[topic]
-            if pub.matching_status.matching:
+            if self.publish_all or pub.matching_status.matching:
                 put_sample(pub, *encode_batch(batch))
 
 
