@@ -334,6 +334,7 @@ def bench_planner(worlds: list[str], positions: int, console: Console) -> dict[s
     three goals, on the world's prior (its occupancy map and virtual map; for EM its graph,
     with the vehicle as a new keyframe tied by odometry to the prior keyframe nearest it)."""
     import numpy as np
+    from rich import box
     from threadpoolctl import threadpool_limits
 
     from vmnav.services.mapper.builder import build
@@ -351,9 +352,13 @@ def bench_planner(worlds: list[str], positions: int, console: Console) -> dict[s
     cfg = load_config()
     pc = cfg.planner
     results: dict[str, Any] = {"positions": positions}
-    table = Table("world", "planner", "replans", "cands", "utility ms median", "p90",
-                  "CPU ms median", "p90", "per cand ms", "A* ms",
-                  title="vmnav bench planner (one core; wall and the planner thread's CPU time)")
+    table = Table(title="bench planner: utility evaluation per replan (ms, one core)",
+                  box=box.SIMPLE_HEAD, pad_edge=False)
+    table.add_column("world", no_wrap=True)
+    table.add_column("planner", no_wrap=True)
+    for name, width in (("n", 3), ("cand", 4), ("wall", 5), ("p90", 5), ("CPU", 5), ("p90", 5),
+                        ("A*", 5)):
+        table.add_column(name, justify="right", no_wrap=True, min_width=width)
     for world_name in worlds:
         world = load_world(world_name)
         prior = load_prior(prior_of(world_name, console))
@@ -410,12 +415,16 @@ def bench_planner(worlds: list[str], positions: int, console: Console) -> dict[s
                    "astar_ms_median": float(np.median(astar))}
             results[world.name][strategy] = row
             table.add_row(world.name, strategy, str(len(u)), f"{row['candidates_median']:.0f}",
-                          f"{row['utility_ms_median']:.3f}", f"{row['utility_ms_p90']:.3f}",
-                          f"{row['utility_cpu_ms_median']:.3f}",
-                          f"{row['utility_cpu_ms_p90']:.3f}", f"{per:.3f}",
-                          f"{row['astar_ms_median']:.2f}")
+                          *(_ms(row[k]) for k in ("utility_ms_median", "utility_ms_p90",
+                                                  "utility_cpu_ms_median", "utility_cpu_ms_p90",
+                                                  "astar_ms_median")))
     Console().print(table)
     return results
+
+
+def _ms(v: float) -> str:
+    """Milliseconds in four or five characters: 2667, 67.4, 0.447."""
+    return f"{v:.0f}" if v >= 100 else f"{v:.1f}" if v >= 10 else f"{v:.3f}"
 
 
 def _graph_with_vehicle(graph: Any, xy: Any, heading: float, cfg: Any) -> Any:
