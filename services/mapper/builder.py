@@ -301,10 +301,11 @@ class IncrementalMap:
         self._fuse(fusion, keys, poses, covariances, np.ones(self.grid.size, dtype=bool))
         return self._snapshot(keys, poses, covariances, fusion)
 
-    def _stack(self, keys: Sequence[int], poses: Sequence[tuple[float, float, float]]
-               ) -> tuple[np.ndarray, ...]:
-        """The footprints of these keyframes end to end: (starts, cells, a, b, independent);
-        the longest stack built before that is a prefix of this one is reused."""
+    def _stack(self, keys: Sequence[int], poses: Sequence[tuple[float, float, float]],
+               remember: bool = True) -> tuple[np.ndarray, ...]:
+        """The footprints of these keyframes end to end: (lengths, cells, a, b, independent);
+        the stack last remembered is reused when it is a prefix of this one (the graph's, for
+        the graph and a candidate's predicted keyframes after it)."""
         pairs = [(int(k), (float(q[0]), float(q[1]), float(q[2])))
                  for k, q in zip(keys, poses, strict=True)]
         done, parts = 0, []
@@ -326,14 +327,14 @@ class IncrementalMap:
         else:
             stacked = (np.zeros(0, np.int64), np.zeros(0, np.int64), np.zeros(0), np.zeros(0),
                        np.zeros((0, 3)))
-        if done == 0 or len(pairs) < 2 * done:  # keep the graph's stack, not a candidate's
+        if remember and done == 0:
             self._stacked = (pairs, stacked)
         return stacked
 
     def _fuse(self, fusion: Fusion, keys: Sequence[int],
               poses: Sequence[tuple[float, float, float]], covariances: np.ndarray,
-              only: np.ndarray) -> None:
-        lengths, cells, a, b, ind = self._stack(keys, poses)
+              only: np.ndarray, remember: bool = True) -> None:
+        lengths, cells, a, b, ind = self._stack(keys, poses, remember)
         starts = np.concatenate([[0], np.cumsum(lengths)]).astype(np.int64)
         theta = np.array([q[2] for q in poses], dtype=float)
         c, s = np.cos(theta), np.sin(theta)
@@ -345,33 +346,45 @@ class IncrementalMap:
 
     def update(self, base: Snapshot, keys: Sequence[int],
                poses: Sequence[tuple[float, float, float]], covariances: np.ndarray) -> Snapshot:
-        """The map of these beliefs, from `base` (built on the same grid)."""
+        """The map of these beliefs, from `base` (built on the same grid). A cell that only new
+        keyframes at the end of the sequence observe besides unchanged ones goes on from its
+        base value with just their observations; a cell that a changed, moved or dropped
+        keyframe observes is fused again from the prior."""
         covariances = np.array(covariances, dtype=float).reshape(-1, 3, 3)
         old = {k: i for i, k in enumerate(base.keys)}
-        affected, self._pending = self._pending, np.zeros(self.grid.size, dtype=bool)
-        seen = set()
+        again, self._pending = self._pending, np.zeros(self.grid.size, dtype=bool)
+        fresh = np.zeros(self.grid.size, dtype=bool)
         base_ld = _logdet3(base.covariances)
         new_ld = _logdet3(covariances)
+        # the new keyframes after the last one the base holds: its map can go on with them
+        known = [i for i, k in enumerate(keys) if k in old]
+        tail = (known[-1] + 1) if known else 0
         for i, (key, pose) in enumerate(zip(keys, poses, strict=True)):
             j = old.get(key)
-            seen.add(key)
-            if j is not None and tuple(base.poses[j]) == tuple(pose) and (
+            if j is None:
+                (fresh if i >= tail else again)[self.footprint(key, pose).cells] = True
+                continue
+            if tuple(base.poses[j]) == tuple(pose) and (
                     abs(new_ld[i] - base_ld[j]) <= self.tolerance):
                 covariances[i] = base.covariances[j]  # unchanged: keep what the base used
                 continue
-            affected[self.footprint(key, pose).cells] = True
-            if j is not None:
-                affected[self.footprint(key, base.poses[j]).cells] = True
+            again[self.footprint(key, pose).cells] = True
+            again[self.footprint(key, base.poses[j]).cells] = True
+        kept = set(keys)
         for key, pose in zip(base.keys, base.poses, strict=True):
-            if key not in seen:
-                affected[self.footprint(key, pose).cells] = True
+            if key not in kept:
+                again[self.footprint(key, pose).cells] = True
         fusion = base.fusion.copy()
-        fusion.dep[affected] = 0.0
-        fusion.ind[affected] = Fusion.prior(1, self.p).ind[0]
-        fusion.observed[affected] = False
-        if affected.any():
-            self._fuse(fusion, keys, poses, covariances, affected)
-        return self._snapshot(keys, poses, covariances, fusion, base, affected)
+        fusion.dep[again] = 0.0
+        fusion.ind[again] = Fusion.prior(1, self.p).ind[0]
+        fusion.observed[again] = False
+        if again.any():
+            self._fuse(fusion, keys, poses, covariances, again)
+        onward = fresh & ~again
+        if onward.any():
+            self._fuse(fusion, keys[tail:], poses[tail:], covariances[tail:], onward,
+                       remember=False)
+        return self._snapshot(keys, poses, covariances, fusion, base, again | fresh)
 
     def _snapshot(self, keys: Sequence[int], poses: Sequence[tuple[float, float, float]],
                   covariances: np.ndarray, fusion: Fusion, base: Snapshot | None = None,
