@@ -121,3 +121,17 @@ def test_loop_search_spread_over_ticks_finds_what_it_finds_at_once(runs):
     assert [o for o in whole if o[0] == topics.SLAM_GRAPH] == [
         o for o in sliced if o[0] == topics.SLAM_GRAPH]
     assert whole == sliced
+
+
+def test_an_exploration_with_a_revisit_closes_loops_and_beats_dead_reckoning(tmp_path):
+    # the basin driven a lap and a half: the second pass revisits the first in its heading
+    laps = str(Path(__file__).parent / "fixtures" / "pool-laps.toml")
+    cfg = load_config(run={"max_sim_time_s": 400.0}, mission={"world": laps},
+                      control={"pose_source": "slam/pose"})
+    result = launch("explore", graph("explore"), cfg, "inproc", tmp_path / "laps.mcap")
+    assert result.status is not None and result.status.state == "reached"
+    report = slam_report(tmp_path / "laps.mcap")
+    assert report.loops_accepted >= 3
+    assert report.worst_loop_error_m < 1.0  # along what each loop measures
+    assert report.graph_rmse_m < report.dead_reckoning_rmse_m
+    assert 0.3 <= report.mean_nees <= 3.0 and 0.3 <= report.online_nees <= 3.0
