@@ -422,9 +422,10 @@ def explore(
     force: ForceOpt = False,
     foxglove: FoxgloveOpt = None,
 ) -> None:
-    """The prior exploration: drive ENV's exploration route with sonar SLAM in the loop
-    (guidance on slam/pose), record it, and report SLAM against the recorded truth. The marina's
-    route takes about 24 minutes simulated (2-3 minutes of wall time)."""
+    """The prior exploration: drive ENV's exploration route with sonar SLAM in the loop, record
+    it, and report SLAM against the recorded truth. Guidance steers on the truth, as the paper's
+    teleoperated explorations did (SLAM sees only the sensors; `mission.explore_steer_on = "slam"`
+    steers on its estimate). The marina's route is 2.3 km, about 38 minutes simulated."""
     from vmnav.cli.paths import Output
 
     path = out_file or _exploration_path(env, seed)

@@ -418,6 +418,11 @@ class MissionConfig(_Section):
                       "heads for; 0: none")
     prior: Path | None = Field(None, description="the prior exploration recording a mission "
                                "starts SLAM and the virtual map from")
+    explore_steer_on: str = Field("truth", pattern="^(truth|slam)$", description="what guidance "
+                                  "steers on in an exploration. truth: teleoperated, as the "
+                                  "paper's explorations were (the operator sees where the "
+                                  "vehicle is; SLAM still sees only the sensors); slam: on "
+                                  "slam/pose, an autonomous exploration")
 
 
 class VmnavConfig(BaseSettings):

@@ -40,9 +40,12 @@ def _plain_launch(graph_name: str, services: tuple[str, ...], cfg: VmnavConfig, 
 
 def explore_config(env: str, seed: int, max_sim_time_s: float,
                    config: Path | None = None) -> VmnavConfig:
-    return load_config(config, run={"seed": seed, "max_sim_time_s": max_sim_time_s},
-                       mission={"world": env, "route": "explore"},
-                       control={"pose_source": "slam/pose"})
+    """An exploration's config: guidance steers on the truth (teleoperated, the paper's way) or
+    on SLAM's estimate, as `mission.explore_steer_on` says; SLAM runs either way."""
+    base = load_config(config, run={"seed": seed, "max_sim_time_s": max_sim_time_s},
+                       mission={"world": env, "route": "explore"})
+    source = "sim/truth" if base.mission.explore_steer_on == "truth" else "slam/pose"
+    return base.with_overrides(control={"pose_source": source})
 
 
 def run_exploration(env: str, seed: int, out_file: Path, runner: str, max_sim_time_s: float,

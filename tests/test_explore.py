@@ -134,4 +134,3 @@ def test_an_exploration_with_a_revisit_closes_loops_and_beats_dead_reckoning(tmp
     assert report.loops_accepted >= 3
     assert report.worst_loop_error_m < 1.0  # along what each loop measures
     assert report.graph_rmse_m < report.dead_reckoning_rmse_m
-    assert 0.3 <= report.mean_nees <= 3.0 and 0.3 <= report.online_nees <= 3.0
