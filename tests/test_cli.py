@@ -155,7 +155,8 @@ def test_ctrl_c_on_the_launcher_stops_the_run_and_finishes_the_recording(tmp_pat
     import time
 
     cfg = tmp_path / "far.toml"
-    cfg.write_text("[toy]\ntarget_xy_m = [100000.0, 0.0]\n")
+    # small chunks: the file grows while the run goes, so the test can tell it is going
+    cfg.write_text("[toy]\ntarget_xy_m = [100000.0, 0.0]\n[recorder]\nchunk_size_bytes = 4096\n")
     record = tmp_path / "interrupted.mcap"
     proc = subprocess.Popen([*VMNAV, "demo", "--max-sim-time", "100000", "--config", str(cfg),
                              "--record", str(record)], stdout=subprocess.PIPE,
