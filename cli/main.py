@@ -444,8 +444,10 @@ def _check_planner(value: str) -> str:
 
 
 PlannerOpt = Annotated[str, typer.Option("--planner", callback=_check_planner,
-                                         help="vm: virtual-map utility (the paper's); sd: "
-                                         "shortest distance")]
+                                         help="vm: virtual-map utility (the paper's); "
+                                         "vm-rel: its cells counted relative to the map's best "
+                                         "cell; sd: shortest distance; em: belief propagation "
+                                         "per candidate (the paper's EM baseline)")]
 
 
 def _check_goal_in_world(env: str, goal: int) -> tuple[float, float]:
@@ -580,8 +582,8 @@ def _draw_mission(record: Path, env: str, trace, title: str) -> Path:  # type: i
 @app.command(rich_help_panel="Recordings")
 def replan(
     file: Annotated[Path, typer.Argument(help="a mission recording (vmnav mission)")],
-    planner: Annotated[str | None, typer.Option("--planner", help="vm or sd"
-                                                + _dflt("the recorded one"))] = None,
+    planner: Annotated[str | None, typer.Option("--planner", help="vm, vm-rel, sd "
+                                                "or em" + _dflt("the recorded one"))] = None,
     out_file: Annotated[Path | None, typer.Option("--out", help="recording of the new planner "
                                                   "outputs"
                                                   + _dflt("FILE.replan-PLANNER.mcap, beside "
