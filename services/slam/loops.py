@@ -31,7 +31,9 @@ Verification of a match (source: the new keyframe and `source_keyframes` before 
 4. repeatability: ICP restarted `restart_m` away must come back to the match, measured along the
    fixed directions only (`registration.restart_checks`);
 5. uniqueness: no rival alignment, offset by at least `rival_exclude_m` along a fixed direction
-   and within 3 sigma, fits as well (`registration.rival_ratio`): a trestle's piles repeat;
+   and within 3 sigma, fits as well (`registration.rival_ratio`): a trestle's piles repeat; a
+   match that fixes one direction only must be unique over `rival_max_m` whatever the sigma
+   (parallel faces: the finger docks of a marina's slips);
 6. the loop factor: the match's covariance (inflated, plus the ICP noise floor) along the fixed
    directions; along a free one the measurement is the estimate's own and its sigma is
    `free_sigma_m`, so the factor says nothing there.
@@ -288,6 +290,11 @@ class LoopCloser:
         # uniqueness: within the region the estimate allows (3 sigma), no rival alignment
         # along the fixed directions as good (repeated structure: only the prior picks)
         rival_m = float(np.clip(three_sigma, p.search_m, p.rival_max_m))
+        if len(fixed) < 2:
+            # a match of parallel faces only: where the estimate is off by more than its
+            # marginal says, the wrong face of a row of parallel ones fits just as well, and
+            # nothing else in the scan tells them apart: it must be unique over the widest window
+            rival_m = p.rival_max_m
         if registration.rival_ratio(source, target, match.pose, rival_m, p.search_step_m,
                                     p.refine_distance_m, p.rival_exclude_m,
                                     directions=fixed) > p.max_rival_ratio:
