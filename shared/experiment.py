@@ -174,7 +174,10 @@ def open_out_dir(out: Path, settings: Settings) -> None:
         except (ValueError, KeyError):
             raise ExperimentError(f"{settings_file} is not an experiment's settings file") \
                 from None
-        differ = _differences(theirs, mine)
+        # the grid may grow by an env: only the worlds both know must be the same files
+        common = set(theirs.get("worlds", {})) & set(mine.get("worlds", {}))
+        differ = _differences({**theirs, "worlds": {k: theirs["worlds"][k] for k in common}},
+                              {**mine, "worlds": {k: mine["worlds"][k] for k in common}})
         if differ:
             raise ExperimentError(
                 f"{out} holds another experiment (its {', '.join(differ[:3])} differ); use "
@@ -190,6 +193,12 @@ def open_out_dir(out: Path, settings: Settings) -> None:
     if not settings_file.exists():
         atomic_write(settings_file, json.dumps({"vmnav": __version__, "settings": mine},
                                                indent=1).encode())
+    else:  # remember the worlds a grown grid added
+        known = json.loads(settings_file.read_text())
+        added = {k: v for k, v in mine["worlds"].items() if k not in known["settings"]["worlds"]}
+        if added:
+            known["settings"]["worlds"].update(added)
+            atomic_write(settings_file, json.dumps(known, indent=1).encode())
 
 
 def _differences(a: dict[str, Any], b: dict[str, Any], prefix: str = "") -> list[str]:
