@@ -243,15 +243,16 @@ def worlds(
     if json_out:
         _print_json(rows)
         return
-    table = Table(box=box.SIMPLE_HEAD, caption="map frame ENU: x east, y north; yaw "
+    table = Table(box=box.SIMPLE_HEAD, caption="map frame ENU, metres (rounded here; --json: "
+                  "exact): x east, y north; yaw "
                   "counter-clockwise from +x (east); compass heading = (90 - yaw) mod 360",
                   caption_justify="left")
-    for head in ("world", "size (m)", "start (m)", "yaw", "goals (m)", "structures"):
+    for head in ("world", "size (m)", "start (m)", "yaw (deg)", "goals (m)", "parts"):
         table.add_column(head, no_wrap=True)
     for r in rows:
         table.add_row(r["name"], "{:g} x {:g}".format(*r["size_m"]),
-                      "({:g}, {:g})".format(*r["start"][:2]), f"{r['start'][2]:g} deg",
-                      "\n".join(f"{i}: ({g[0]:g}, {g[1]:g})"
+                      "({:.0f}, {:.0f})".format(*r["start"][:2]), f"{r['start'][2]:.0f}",
+                      "\n".join(f"{i}: ({g[0]:.0f}, {g[1]:.0f})"
                                 for i, g in enumerate(r["goals"], start=1)),
                       str(r["structures"]))
     out.print(table)

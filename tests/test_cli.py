@@ -197,7 +197,7 @@ def test_worlds_table_fits_80_columns_and_states_the_yaw_convention():
                           env=env, check=True)
     assert "…" not in proc.stdout and max(len(ln) for ln in proc.stdout.splitlines()) <= 80
     assert "counter-clockwise from +x (east)" in proc.stdout
-    assert "3: (200, 188)" in proc.stdout  # a goal's coordinates stay on one line
+    assert "3: (228, 370)" in proc.stdout  # a goal's coordinates stay on one line
 
 
 def test_inspect_table_does_not_cut_names_at_80_columns(tmp_path):
