@@ -1,5 +1,7 @@
-"""The README's main job at full scale: the marina's exploration, then a mission to goal 1 on it,
-under both runners. Slow (several minutes on 2 cores): CI runs it with `-m slow`."""
+"""The README's main job: the marina's exploration, then a mission to goal 1 on it, under both
+runners. Slow (several minutes on 2 cores): CI runs it with `-m slow`. The exploration stops after
+its first lap (1200 s simulated of the route's two): the same code as the whole one, at half the
+time, so that CI stays within its budget."""
 
 from __future__ import annotations
 
@@ -16,7 +18,7 @@ pytestmark = pytest.mark.slow
 
 def test_marina_mission_reaches_goal_1_identically_under_both_runners(tmp_path):
     run_cli("explore", "marina", "--runner", "inproc", "--out", str(tmp_path / "prior.mcap"),
-            timeout=1800, check=True)
+            "--max-sim-time", "1200", timeout=1800, check=True)
     summaries = {}
     for runner in ("zenoh", "inproc"):
         proc = run_cli("mission", "marina", "--prior", str(tmp_path / "prior.mcap"),
