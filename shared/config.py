@@ -247,8 +247,10 @@ class SlamConfig(_Section):
     loop_candidates: int = Field(2, ge=1, description="closest candidates tried per keyframe, "
                                  "each more than loop_submap_keyframes from the others (a "
                                  "neighbour's target is nearly the same submap)")
-    loop_max_heading_deg: float = Field(60.0, gt=0, description="candidates only from "
-                                        "similar headings")
+    loop_max_heading_deg: float = Field(30.0, gt=0, description="candidates only from "
+                                        "similar headings: views 30-60 deg apart share little "
+                                        "of the 130 deg aperture, and their best fit can be a "
+                                        "wrong face (the marina's pier head: 8-9 m off at 60)")
     loop_submap_keyframes: int = Field(5, ge=0, description="old keyframes each side in the "
                                        "loop target")
     loop_source_keyframes: int = Field(4, ge=0, description="keyframes before the new one "
