@@ -40,6 +40,8 @@ from vmnav.shared.zenoh_runner import (
     session_config,
 )
 
+PUBLISH_MATCH_TIMEOUT_S = 10.0  # how long a watched run's service waits to be heard outside
+
 
 class _Stop(Exception):
     pass
@@ -155,6 +157,14 @@ class _Worker:
                                          express=True)
             for t in service.outputs
         }
+        if self.publish_all:
+            # a watcher was there before the run: wait (wall time, a few ms) until Zenoh has
+            # told this peer of its subscription, else the first tick's puts (the goal) go
+            # nowhere. Payloads do not depend on it; only who hears them.
+            deadline = time.monotonic() + PUBLISH_MATCH_TIMEOUT_S
+            while (time.monotonic() < deadline
+                   and not all(p.matching_status.matching for p in self.pubs.values())):
+                time.sleep(0.01)
         self.dones: dict[tuple[str, int], dict[str, Any]] = {}
         self.counts: Counts = {}
         self.started = False
