@@ -6,7 +6,7 @@ whose last mission status is terminal, or the tick that reaches the time limit (
 then the flushing services (the recorder) step once more, to take what is still in flight.
 
 The in-process runner drives the ticks from one loop (`drive`); the Zenoh runner has no such loop:
-each worker applies the same rules to the done messages it receives (shared/zenoh_runner.py).
+each service applies the same rules to the steps it receives (shared/zenoh_service.py).
 """
 
 from __future__ import annotations
