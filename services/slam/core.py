@@ -240,10 +240,9 @@ class Slam:
         """Bruce's ICP noise as the floor, plus the match's own (inflated) covariance, which is
         large along the directions a scan pair leaves unconstrained."""
         cfg = self.cfg
-        cov = registration.match_covariance(source, target, match, cfg.icp_max_distance_m,
-                                            normal_k=cfg.normal_neighbors, normals=normals,
-                                            tree=tree)
-        return cov * cfg.loop_covariance_inflation + np.diag(np.square(cfg.icp_sigmas))
+        return registration.factor_covariance(source, target, match, cfg.icp_max_distance_m,
+                                              cfg.loop_covariance_inflation, cfg.icp_sigmas,
+                                              normals, tree, cfg.normal_neighbors)
 
     # -- outputs
 

@@ -311,9 +311,8 @@ class LoopCloser:
         the directions it fixes; along a free direction the estimate's own relative position
         with sigma `free_sigma_m`."""
         p = self.p
-        cov = registration.match_covariance(source, target, match, p.icp_max_distance_m,
-                                            normals=normals, tree=tree)
-        cov = cov * p.covariance_inflation + np.diag(np.square(p.icp_sigmas))
+        cov = registration.factor_covariance(source, target, match, p.icp_max_distance_m,
+                                             p.covariance_inflation, p.icp_sigmas, normals, tree)
         x, y, th = match.pose
         if len(fixed) < 2:
             free = np.array([-fixed[0][1], fixed[0][0]])

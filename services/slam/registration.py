@@ -289,3 +289,14 @@ def match_covariance(source: np.ndarray, target: np.ndarray, match: Match,
         return np.diag([1e2, 1e2, 1.0])
     sigma2 = max(float(np.mean(r**2)), floor_m**2)
     return sigma2 * np.linalg.inv(J.T @ J + 1e-9 * np.eye(3))
+
+
+def factor_covariance(source: np.ndarray, target: np.ndarray, match: Match, max_distance_m: float,
+                      inflation: float, floor_sigmas: tuple[float, float, float],
+                      normals: np.ndarray | None = None, tree: cKDTree | None = None,
+                      normal_k: int = 6) -> np.ndarray:
+    """The covariance a match's factor carries (ICP and loops): its own covariance inflated
+    (sonar points are not independent), plus the ICP noise as a floor (Bruce's)."""
+    cov = match_covariance(source, target, match, max_distance_m, normal_k=normal_k,
+                           normals=normals, tree=tree)
+    return cov * inflation + np.diag(np.square(floor_sigmas))
