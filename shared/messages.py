@@ -517,7 +517,8 @@ class Candidate(JsonMessage):
     waypoint: tuple[float, float]
     heading_rad: float
     path: tuple[tuple[float, float], ...]
-    uncertainty: float  # sum of log det Sigma_v: over the crossed cells (vm, vm-rel: relative), all cells (em)
+    # sum of log det Sigma_v: over the crossed cells (vm; vm-rel: relative), all cells (em)
+    uncertainty: float
     length_m: float
     utility: float
 
