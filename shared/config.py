@@ -376,6 +376,14 @@ class PlannerConfig(_Section):
                                    "milestone")
     roadmap_star: bool = Field(False, description="PRM* instead of PRM")
     clearance_m: float = Field(3.0, ge=0, description="keep this far from occupied cells")
+    clearance_sigmas: float = Field(2.0, ge=0, description="the clearance grows by this many "
+                                    "standard deviations of the position estimate (the major "
+                                    "axis of the pose marginal), so that a vehicle less sure "
+                                    "where it is keeps farther from what it has mapped; 0: a "
+                                    "fixed clearance")
+    clearance_max_m: float = Field(8.0, ge=0, description="the grown clearance at most; where "
+                                   "no route keeps it, the planner steps down to halfway and "
+                                   "then to clearance_m")
     occupied_percent: int = Field(85, ge=0, le=100, description="an occupancy cell at least this "
                                   "likely occupied is an obstacle: 85 % takes two returns more "
                                   "than misses, because CFAR's false alarms (1e-3 of ~19 000 "

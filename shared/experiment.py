@@ -96,8 +96,9 @@ class Grid:
     prior_seeds: tuple[int, ...]
 
     def trials(self) -> list[Trial]:
-        return [Trial(env_name(e), g, p, s, ps) for e, ps, g, s, p in
-                product(self.envs, self.prior_seeds, self.goals, self.seeds, self.planners)]
+        """Seed by seed: an experiment stopped half-way holds the same seeds of every pair."""
+        return [Trial(env_name(e), g, p, s, ps) for s, ps, e, g, p in
+                product(self.seeds, self.prior_seeds, self.envs, self.goals, self.planners)]
 
 
 def env_name(env: str) -> str:

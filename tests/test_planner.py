@@ -331,3 +331,36 @@ def test_planner_publishes_candidates_path_and_timing():
         assert c.path[0] == pytest.approx((20.0, 20.0)) and c.path[-1] == pytest.approx((80, 20))
     names = {t.name for t in by[topics.timing("planner")]}
     assert {"roadmap", "utility", "astar", "replan"} <= names
+
+
+def _planned_path(sigma_m: float, occupancy, goal, pose):
+    p = small_planner("sd")
+    inbox = planner_inbox(goal, pose, occupancy)
+    inbox[1] = Envelope.wrap(topics.SLAM_POSE, 0, PoseEstimate(
+        x_m=pose[0], y_m=pose[1], yaw_rad=0.0,
+        covariance=tuple(np.diag([sigma_m ** 2, (sigma_m / 2) ** 2, 1e-4]).reshape(-1))))
+    out = p.step(0, inbox)
+    (path,) = [e.decode() for e in out if e.topic == topics.PATH]
+    (cands,) = [e.decode() for e in out if e.topic == topics.CANDIDATES]
+    return p, path, cands.candidates[cands.chosen].path  # the whole way to the goal
+
+
+def test_the_clearance_grows_with_the_position_uncertainty():
+    # a wall with an 8 m passage on the south edge (short) and a 20 m one in the north (long)
+    occupancy = grid_with([(45.0, 8.0, 55.0, 40.0)])
+    sure, _, sure_path = _planned_path(0.05, occupancy, (80.0, 4.0), (20.0, 4.0))
+    lost, _, lost_path = _planned_path(3.0, occupancy, (80.0, 4.0), (20.0, 4.0))
+    assert sure.clearance_levels() == [3.25, 3.0]  # 3 m + 2 sigma, rounded up to 0.25 m
+    assert lost.clearance_levels() == [8.0, 5.5, 3.0]  # capped at planner.clearance_max_m
+    assert max(y for _, y in sure_path) < 8.0  # sure of itself: through the short passage
+    assert max(y for _, y in lost_path) > 40.0  # unsure: the wide one, 8 m off the wall
+    assert lost.clearance.clearance_m == 8.0
+
+
+def test_a_narrow_passage_is_still_taken_at_a_lower_clearance():
+    # one 16 m passage between two walls: 8 m each side does not fit, halfway (5.5 m) does
+    walls = grid_with([(45.0, 0.0, 55.0, 40.0), (45.0, 56.0, 55.0, 60.0)])
+    p, path, whole = _planned_path(3.0, walls, (80.0, 20.0), (20.0, 20.0))
+    assert path.kind == "sd" and p.clearance.clearance_m == 5.5
+    pts = polyline_samples(np.array(whole), 0.5)
+    assert ClearanceMap(walls, 85, 5.0, (0, 0, 100, 60)).free(pts[1:]).all()

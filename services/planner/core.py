@@ -132,7 +132,8 @@ class Planner:
         self.occupancy: OccupancyGrid | None = None
         self.costmap: CostMap | None = None
         self.roadmap: Roadmap | None = None
-        self.clearance: ClearanceMap | None = None
+        self.base: ClearanceMap | None = None  # the occupancy map at planner.clearance_m
+        self.clearance: ClearanceMap | None = None  # ... at the clearance the plan keeps
         self.current: Current | None = None
         self.visited: list[np.ndarray] = []
         self.replans = 0
@@ -181,8 +182,10 @@ class Planner:
         self._fresh_map = False
         cfg = self.cfg
         assert self.occupancy is not None and self.goal is not None
-        self.clearance = ClearanceMap(self.occupancy, cfg.occupied_percent, cfg.clearance_m,
-                                      self.bounds)
+        self.base = ClearanceMap(self.occupancy, cfg.occupied_percent, cfg.clearance_m,
+                                 self.bounds)
+        level = self.clearance.clearance_m if self.clearance is not None else cfg.clearance_m
+        self.clearance = self.base.widened(level)
         if self.roadmap is None:
             self._check_ends()
             watch = Stopwatch()
@@ -219,7 +222,7 @@ class Planner:
         d = np.hypot(*(pts - here).T)
         ahead = pts[int(np.argmin(d)):]
         # the vehicle's own surroundings may be within the clearance of a wall it just saw
-        ahead = ahead[np.hypot(*(ahead - here).T) > self.cfg.clearance_m + 1.0]
+        ahead = ahead[np.hypot(*(ahead - here).T) > self.clearance.clearance_m + 1.0]
         return bool(len(ahead)) and not bool(self.clearance.free(ahead).all())
 
     # -- replanning
@@ -276,8 +279,15 @@ class Planner:
         assert self.pose is not None and self.goal is not None and self.roadmap is not None
         here = np.array([self.pose.x_m, self.pose.y_m])
         goal = np.array([self.goal.x_m, self.goal.y_m])
-        with watch.time("astar"):
-            sd = self.roadmap.shortest(here, goal, p_clearance=False)
+        assert self.base is not None
+        sd = None
+        for level in self.clearance_levels():
+            self.clearance = self.base.widened(level)
+            self.roadmap.update(self.clearance)
+            with watch.time("astar"):
+                sd = self.roadmap.shortest(here, goal, p_clearance=False)
+            if sd is not None:
+                break
         if sd is None:
             raise NoPathFound(
                 f"no path from {_xy(here)} to the goal {_xy(goal)} through the roadmap "
@@ -299,6 +309,21 @@ class Planner:
             options.append(Option(a, np.vstack([first.points, rest.points[1:]]), first.points,
                                   False))
         return options
+
+    def clearance_levels(self) -> list[float]:
+        """The clearances a replan tries, widest first: planner.clearance_m grown by
+        planner.clearance_sigmas standard deviations of the position estimate (at most
+        planner.clearance_max_m, in steps of a quarter metre so that it does not change at every
+        tick), then halfway down, then planner.clearance_m itself."""
+        cfg = self.cfg
+        assert self.pose is not None
+        cov = np.asarray(self.pose.covariance, dtype=float).reshape(3, 3)[:2, :2]
+        sigma = math.sqrt(max(float(np.linalg.eigvalsh(cov).max()), 0.0))
+        top = max(cfg.clearance_max_m, cfg.clearance_m)
+        grown = min(top, cfg.clearance_m + math.ceil(4 * cfg.clearance_sigmas * sigma) / 4)
+        levels = [grown, cfg.clearance_m + math.ceil(2 * (grown - cfg.clearance_m)) / 4,
+                  cfg.clearance_m]
+        return sorted(set(levels), reverse=True)
 
     @staticmethod
     def _along(path: np.ndarray, point: np.ndarray) -> float:

@@ -34,13 +34,28 @@ class ClearanceMap:
         self.res = float(occupancy.resolution_m)
         grid = np.asarray(occupancy.occupancy)
         self.obstacle = grid >= occupied_percent
-        if self.obstacle.any():
-            distance = ndimage.distance_transform_edt(~self.obstacle) * self.res
+        self.distance = (ndimage.distance_transform_edt(~self.obstacle) * self.res
+                         if self.obstacle.any() else None)
+        self._set_clearance(clearance_m)
+        self.shape = self.obstacle.shape
+
+    def _set_clearance(self, clearance_m: float) -> None:
+        self.clearance_m = float(clearance_m)
+        if self.distance is not None:
             # a cell is blocked when any part of it may lie within the clearance
-            self.blocked = distance <= clearance_m + self.res * math.sqrt(0.5)
+            self.blocked = self.distance <= clearance_m + self.res * math.sqrt(0.5)
         else:
             self.blocked = np.zeros_like(self.obstacle)
-        self.shape = self.obstacle.shape
+
+    def widened(self, clearance_m: float) -> ClearanceMap:
+        """The same map with another clearance (the distance transform is shared)."""
+        if clearance_m == self.clearance_m:
+            return self
+        other = object.__new__(ClearanceMap)
+        other.bounds, other.origin, other.res = self.bounds, self.origin, self.res
+        other.obstacle, other.distance, other.shape = self.obstacle, self.distance, self.shape
+        other._set_clearance(clearance_m)
+        return other
 
     def cells(self, xy: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """(flat cell index or -1 outside the grid, inside-the-bounds mask) of points (N, 2)."""
@@ -79,7 +94,14 @@ class ClearanceMap:
 
     def segment_free(self, a: np.ndarray, b: np.ndarray, step_m: float,
                      clearance: bool = True) -> bool:
-        return bool(self.free(samples(a, b, step_m), clearance).all())
+        """Is the segment a-b free? With clearance=False, a is the vehicle: it may lie within
+        the clearance of a wall it has just seen, so the segment need only miss obstacles near
+        a (within the clearance plus a metre) and keeps the clearance beyond."""
+        pts = samples(a, b, step_m)
+        if clearance:
+            return bool(self.free(pts).all())
+        near = np.hypot(*(pts - pts[0]).T) <= self.clearance_m + 1.0
+        return bool(self.free(pts[near], False).all() and self.free(pts[~near]).all())
 
 
 def samples(a: np.ndarray, b: np.ndarray, step_m: float) -> np.ndarray:
