@@ -8,7 +8,6 @@ from __future__ import annotations
 
 import json
 import sys
-import time
 from pathlib import Path
 from typing import Annotated
 
@@ -19,6 +18,7 @@ from rich.table import Table
 
 from vmnav.cli.experiment import experiment_app
 from vmnav.cli.live import FoxgloveOpt
+from vmnav.cli.rerun import rerun_app
 from vmnav.shared import __version__
 from vmnav.shared.errors import VmnavError
 
@@ -33,6 +33,7 @@ app = typer.Typer(
 bench_app = typer.Typer(help="Benchmarks: medians over repeated runs.", no_args_is_help=True)
 app.add_typer(bench_app, name="bench", rich_help_panel="Measure")
 app.add_typer(experiment_app, name="experiment", rich_help_panel="Run")
+app.add_typer(rerun_app)  # rerun, replan, vmap
 
 console = Console(stderr=True)
 out = Console()
@@ -578,174 +579,6 @@ def _draw_mission(record: Path, env: str, trace, title: str) -> Path:  # type: i
     prior = 4 * float(np.log(cfg.mapper.prior_sigma_m)) if cfg else None  # log det(s0^2 I)
     return plot_mission(vmap, load_world(env), trace, cands, title, png,
                         replan_stamp_ns=stamp, prior_logdet=prior)
-
-
-@app.command(rich_help_panel="Recordings")
-def replan(
-    file: Annotated[Path, typer.Argument(help="a mission recording (vmnav mission)")],
-    planner: Annotated[str | None, typer.Option("--planner", help="vm, vm-rel, sd "
-                                                "or em" + _dflt("the recorded one"))] = None,
-    out_file: Annotated[Path | None, typer.Option("--out", help="recording of the new planner "
-                                                  "outputs"
-                                                  + _dflt("FILE.replan-PLANNER.mcap, beside "
-                                                          "FILE"))] = None,
-    json_out: JsonSummaryOpt = False,
-    force: ForceOpt = False,
-) -> None:
-    """Re-plan a mission offline: feed its recorded planner inputs, tick by tick, to a fresh
-    planner, write the new planner outputs to a recording, and compare every replan's decision
-    with the recorded one. With the recorded planner and config they must all be equal (exit 1
-    if not); with another planner the table shows where it would have chosen differently."""
-    from rich.progress import Progress
-
-    from vmnav.cli.paths import Output, derived_metadata, guard_input
-    from vmnav.shared import topics
-    from vmnav.shared.analysis import recorded_config
-    from vmnav.shared.errors import RecordingError
-    from vmnav.shared.offline import rerun
-    from vmnav.shared.recording import RecordingWriter, iter_envelopes
-    from vmnav.shared.wiring import RunContext
-
-    cfg = recorded_config(file)
-    if cfg is None:
-        raise RecordingError(f"{file} has no vmnav.config metadata: not a vmnav run")
-    if cfg.mission.route != "planner":
-        raise RecordingError(f"{file} is not a mission recording (its route is "
-                             f"{cfg.mission.route!r}); record one with vmnav mission")
-    recorded_planner = cfg.planner.strategy
-    planner = _check_planner(planner) if planner else recorded_planner
-    new_cfg = cfg.with_overrides(planner={"strategy": planner})
-    outputs = [Output(out_file or file.with_suffix(f".replan-{planner}.mcap"),
-                      out_file is not None)]
-    guard_input(file, outputs)
-    _claim(outputs, force)
-    out_file = outputs[0].path
-    watched = (topics.PATH, topics.CANDIDATES)
-    recorded = [e for e in iter_envelopes(file) if e.topic in watched and e.publisher == "planner"]
-    ctx = RunContext("replan", new_cfg, ("planner",))
-    meta = derived_metadata(file, "replan", new_cfg.to_json(), planner=planner,
-                            recorded_planner=recorded_planner)
-    writer = RecordingWriter(out_file, meta)
-    new: list = []  # type: ignore[type-arg]
-    try:
-        with Progress(console=console, transient=True) as bar:
-            task = bar.add_task("re-planning", total=None)
-
-            def on_tick(k: int, n: int) -> None:
-                if k % 100 == 0:
-                    bar.update(task, completed=k, total=n)
-
-            for env in rerun(file, "planner", ctx, on_tick):
-                writer.write(env)
-                if env.topic in watched:
-                    new.append(env)
-    finally:
-        writer.close()
-
-    def decisions(envs: list) -> dict[int, tuple[int, object]]:  # type: ignore[type-arg]
-        return {m.replan: (e.stamp_ns, m) for e in envs if e.topic == topics.PATH
-                for m in [e.decode()]}
-
-    old_d, new_d = decisions(recorded), decisions(new)
-    identical = [(e.topic, e.stamp_ns, e.payload) for e in recorded] == [
-        (e.topic, e.stamp_ns, e.payload) for e in new]
-    rows = []
-    for n in sorted(set(old_d) | set(new_d)):
-        o, w = old_d.get(n), new_d.get(n)
-
-        def show(d) -> str:  # type: ignore[no-untyped-def]
-            if d is None:
-                return "-"
-            m = d[1]
-            return f"{m.kind} ({m.waypoint[0]:.1f}, {m.waypoint[1]:.1f})" if m.kind != "none" \
-                else f"failed: {m.reason}"
-
-        same = o is not None and w is not None and o[0] == w[0] and o[1] == w[1]
-        rows.append({"replan": n, "t_s": (o or w)[0] / 1e9, "recorded": show(o), "new": show(w),
-                     "same": same})
-    table = Table("replan", "t (s)", f"recorded ({recorded_planner})", f"new ({planner})", "same")
-    for r in rows:
-        table.add_row(str(r["replan"]), f"{r['t_s']:.1f}", r["recorded"], r["new"],
-                      "yes" if r["same"] else "[bold]no[/]")
-    (console if json_out else out).print(table)  # with --json, stdout carries the JSON alone
-    differ = sum(not r["same"] for r in rows)
-    console.print(f"{len(rows) - differ} of {len(rows)} replans chose the same; outputs "
-                  f"{'identical to' if identical else 'differ from'} the recording's; "
-                  f"written to {out_file}")
-    if json_out:
-        _print_json({"recording": str(file), "planner": planner,
-                     "recorded_planner": recorded_planner, "replans": len(rows),
-                     "same": len(rows) - differ, "identical": identical,
-                     "out": str(out_file), "decisions": rows})
-    if planner == recorded_planner and not identical:
-        console.print("[bold red]error:[/] the same planner and config decided differently: "
-                      "the planner is not deterministic")
-        raise typer.Exit(1)
-
-
-@app.command(rich_help_panel="Recordings")
-def vmap(
-    file: Annotated[Path, typer.Argument(help="a recording with slam/graph and slam/occupancy "
-                                         "(an exploration, say)")],
-    out_file: Annotated[Path | None, typer.Option("--out", help="recording to write with "
-                                                  "map/virtual"
-                                                  + _dflt("FILE.vmap.mcap, beside FILE"))] = None,
-    png: Annotated[Path | None, typer.Option(help="PNG to draw"
-                                             + _dflt("the --out file with .png"))] = None,
-    force: ForceOpt = False,
-) -> None:
-    """Build the virtual map from the last slam/graph and slam/occupancy of a recording, write
-    it as a recording with map/virtual, and draw it."""
-    import numpy as np
-
-    from vmnav.cli.paths import Output, derived_metadata, guard_input
-    from vmnav.cli.plots import plot_virtual_map
-    from vmnav.services.mapper.builder import build
-    from vmnav.services.mapper.service import params_of
-    from vmnav.shared import topics
-    from vmnav.shared.analysis import recorded_config
-    from vmnav.shared.bus import Envelope
-    from vmnav.shared.config import load_config
-    from vmnav.shared.errors import RecordingError
-    from vmnav.shared.recording import RecordingWriter, iter_envelopes, read_metadata
-    from vmnav.shared.world import WorldError, load_world
-
-    read_metadata(file)  # a missing or bad file fails here, before anything is written
-    record_out = Output(out_file or file.with_suffix(".vmap.mcap"), out_file is not None)
-    png_out = Output(png or record_out.path.with_suffix(".png"),
-                     png is not None or out_file is not None, "--png")
-    guard_input(file, [record_out, png_out])
-    _claim([record_out, png_out], force)
-    out_file, png = record_out.path, png_out.path
-    last: dict[str, Envelope] = {}
-    for env in iter_envelopes(file):
-        if env.topic in (topics.SLAM_GRAPH, topics.SLAM_OCCUPANCY):
-            last[env.topic] = env
-    missing = [t for t in (topics.SLAM_GRAPH, topics.SLAM_OCCUPANCY) if t not in last]
-    if missing:
-        raise RecordingError(f"{file} has no {' or '.join(missing)}: record an exploration "
-                             "first (vmnav explore ENV)")
-    cfg = recorded_config(file) or load_config()
-    graph, occupancy = last[topics.SLAM_GRAPH].decode(), last[topics.SLAM_OCCUPANCY].decode()
-    stamp = max(e.stamp_ns for e in last.values())
-    with console.status("building the virtual map"):
-        t0 = time.perf_counter()
-        vm = build(graph, occupancy, params_of(cfg), stamp)
-        wall = time.perf_counter() - t0
-    meta = derived_metadata(file, "vmap", cfg.to_json(), keyframes=str(len(graph.keys)))
-    writer = RecordingWriter(out_file, meta)
-    writer.write(Envelope(topics.VIRTUAL_MAP, stamp, vm.encode(), "mapper", 0))
-    writer.close()
-    try:
-        world = load_world(cfg.mission.world)
-    except WorldError:
-        world = None
-    plot_virtual_map(vm, world, np.array(graph.poses)[:, :2], png,
-                     prior_logdet=4 * float(np.log(cfg.mapper.prior_sigma_m)))
-    observed = int((vm.logdet < np.log(cfg.mapper.prior_sigma_m**4) - 1e-9).sum())
-    console.print(f"virtual map {vm.cov_xx.shape[1]} x {vm.cov_xx.shape[0]} cells of "
-                  f"{vm.resolution_m:g} m from {len(graph.keys)} keyframes in {wall:.2f} s; "
-                  f"{observed} cells observed; wrote {out_file} and {png}")
 
 
 @app.command(rich_help_panel="Recordings")

@@ -310,3 +310,57 @@ def mission_report(path: Path, allow_truncated: bool = False, run: RunData | Non
         utility_ms_mean=float(np.mean(timing["utility"])) if timing["utility"] else nan,
         astar_ms_mean=float(np.mean(timing["astar"])) if timing["astar"] else nan,
         loops_accepted=loops)
+
+
+@dataclass
+class BuiltVirtualMap:
+    """A virtual map built offline from the last slam/graph and slam/occupancy of a recording."""
+
+    vm: Any  # messages.VirtualMap
+    graph: Any  # messages.PoseGraph it was built from
+    config: VmnavConfig  # the recording's (else the defaults): the mapper's parameters
+    stamp_ns: int  # the later of the two inputs' stamps: the map's stamp
+    wall_s: float  # the build's wall-clock seconds
+
+    def observed_cells(self) -> int:
+        """Cells the map has observed: their uncertainty below the prior's."""
+        prior = np.log(self.config.mapper.prior_sigma_m**4)
+        return int((self.vm.logdet < prior - 1e-9).sum())
+
+    def write(self, out: Path, metadata: dict[str, dict[str, str]]) -> None:
+        """A recording holding the map alone, on map/virtual as the mapper publishes it."""
+        from vmnav.shared.bus import Envelope
+        from vmnav.shared.recording import RecordingWriter
+
+        writer = RecordingWriter(out, metadata)
+        try:
+            writer.write(Envelope(topics.VIRTUAL_MAP, self.stamp_ns, self.vm.encode(), "mapper", 0))
+        finally:
+            writer.close()
+
+
+def build_virtual_map(path: Path) -> BuiltVirtualMap:
+    """The virtual map of the last slam/graph and slam/occupancy of the recording at `path`,
+    with the mapper parameters of its config (`vmnav vmap`)."""
+    import time
+
+    from vmnav.services.mapper.builder import build
+    from vmnav.services.mapper.service import params_of
+    from vmnav.shared.config import load_config
+    from vmnav.shared.errors import RecordingError
+
+    wanted = (topics.SLAM_GRAPH, topics.SLAM_OCCUPANCY)
+    last = {}
+    for env in iter_envelopes(path):
+        if env.topic in wanted:
+            last[env.topic] = env
+    missing = [t for t in wanted if t not in last]
+    if missing:
+        raise RecordingError(f"{path} has no {' or '.join(missing)}: record an exploration "
+                             "first (vmnav explore ENV)")
+    cfg = recorded_config(path) or load_config()
+    graph, occupancy = last[topics.SLAM_GRAPH].decode(), last[topics.SLAM_OCCUPANCY].decode()
+    stamp = max(e.stamp_ns for e in last.values())
+    t0 = time.perf_counter()
+    vm = build(graph, occupancy, params_of(cfg), stamp)
+    return BuiltVirtualMap(vm, graph, cfg, stamp, time.perf_counter() - t0)

@@ -490,6 +490,12 @@ def config_from_json(text: str) -> VmnavConfig:
     return VmnavConfig.model_validate_json(text)  # validation alone reads no environment
 
 
+def with_file(config: VmnavConfig, path: Path) -> VmnavConfig:
+    """`config` with the values a TOML or JSON file sets replacing its own; the rest kept (a
+    recording's config with a few values changed, say)."""
+    return config.with_overrides(**_read_file(Path(path)))
+
+
 def _read_file(path: Path) -> dict[str, Any]:
     if not path.is_file():
         raise ConfigError(f"config file {path} does not exist")
