@@ -30,23 +30,26 @@ ForceOpt = Annotated[bool, typer.Option("--force", help="replace output files th
 
 
 def _claim_one(source: Path, out_file: Path | None, default: Path, force: bool) -> Path:
-    """The recording a command writes: claimed before the work starts, never over its input."""
-    from vmnav.cli.main import _claim
-    from vmnav.cli.paths import Output, guard_input
+    """The recording a command writes: checked before the work starts, never over its input
+    (announced by `_start`, once the service is built)."""
+    from vmnav.cli.paths import Output, claim, guard_input
 
     outputs = [Output(out_file or default, out_file is not None)]
     guard_input(source, outputs)
-    _claim(outputs, force)
-    return outputs[0].path
+    return claim(outputs, force)[0]
 
 
-def _rerun_with_progress(file: Path, service: str, ctx: RunContext, out_file: Path,
-                         meta: dict[str, dict[str, str]], factory: Factory | None = None,
-                         keep: tuple[str, ...] = ()) -> RerunReport:
+def _start(file: Path, service: str, ctx: RunContext, out_file: Path,
+           meta: dict[str, dict[str, str]], factory: Factory | None = None,
+           keep: tuple[str, ...] = ()) -> RerunReport:
+    """Build the service (a failure is one error line), say where its outputs go, and re-run it
+    with a progress bar."""
     from rich.progress import Progress
 
-    from vmnav.shared.offline import rerun_to_recording
+    from vmnav.shared.offline import Rerun, rerun_to_recording
 
+    run = Rerun(file, service, ctx, factory)
+    console.print(f"will write {out_file.resolve()}", highlight=False, soft_wrap=True)
     with Progress(console=console, transient=True) as bar:
         task = bar.add_task(f"re-running {service}", total=None)
 
@@ -54,7 +57,7 @@ def _rerun_with_progress(file: Path, service: str, ctx: RunContext, out_file: Pa
             if k % 100 == 0:
                 bar.update(task, completed=k, total=n)
 
-        return rerun_to_recording(file, service, ctx, out_file, meta, factory, keep, on_tick)
+        return rerun_to_recording(run, out_file, meta, keep, on_tick)
 
 
 def _swapped_factory(service: str, swaps: list[str]) -> tuple[str | None, Factory | None]:
@@ -117,7 +120,7 @@ def rerun(
     from vmnav.cli.paths import derived_metadata
     from vmnav.shared.analysis import recorded_config
     from vmnav.shared.config import with_file
-    from vmnav.shared.errors import RecordingError
+    from vmnav.shared.errors import ConfigError, RecordingError
     from vmnav.shared.offline import check_rerunnable
     from vmnav.shared.wiring import RunContext, spec
 
@@ -127,13 +130,17 @@ def rerun(
     if cfg is None:
         raise RecordingError(f"{file} has no vmnav.config metadata: not a vmnav run")
     if config is not None:
+        recorded_tick = cfg.run.tick_ns
         cfg = with_file(cfg, config)
+        if cfg.run.tick_ns != recorded_tick:
+            raise ConfigError(f"{config} changes the tick: a re-run steps on the recording's "
+                              f"ticks ({recorded_tick} ns)")
     out_file = _claim_one(file, out_file, file.with_suffix(f".rerun-{service}.mcap"), force)
     factory_name = factory_name or spec(service).factory
     meta = derived_metadata(file, "rerun", cfg.to_json(), service=service, factory=factory_name,
                             config=str(config) if config else "recorded")
-    report = _rerun_with_progress(file, service, RunContext(f"rerun-{service}", cfg, (service,)),
-                                  out_file, meta, factory)
+    report = _start(file, service, RunContext(f"rerun-{service}", cfg, (service,)), out_file,
+                    meta, factory)
     (console if json_out else out).print(_table(report))  # with --json, stdout: the JSON alone
     first = report.first_difference()
     where = "identical to the recording's" if first is None else (
@@ -191,8 +198,8 @@ def replan(
     out_file = _claim_one(file, out_file, file.with_suffix(f".replan-{planner}.mcap"), force)
     meta = derived_metadata(file, "replan", new_cfg.to_json(), planner=planner,
                             recorded_planner=recorded_planner)
-    report = _rerun_with_progress(file, "planner", RunContext("replan", new_cfg, ("planner",)),
-                                  out_file, meta, keep=(topics.PATH,))
+    report = _start(file, "planner", RunContext("replan", new_cfg, ("planner",)), out_file, meta,
+                    keep=(topics.PATH,))
     recorded = (e for e in iter_envelopes(file) if e.topic == topics.PATH
                 and e.publisher == "planner")
     rows = decision_table(recorded, report.kept)

@@ -107,24 +107,44 @@ def _fresh(service_name: str, ctx: RunContext, factory: Factory | None) -> Servi
     return service
 
 
+class Rerun:
+    """A fresh `service_name` of `ctx` (built by `factory`, else by the wiring table's), ready to
+    step through the recording's ticks. Built, and its feed read, at once: a service that does not
+    build or a recording that is no lockstep run fails here, before anything is written."""
+
+    def __init__(self, path: Path, service_name: str, ctx: RunContext,
+                 factory: Factory | None = None) -> None:
+        check_rerunnable(service_name)
+        self.path, self.name = Path(path), service_name
+        self.service: Service = _fresh(service_name, ctx, factory)
+        try:
+            self.feed = feed_of(path, tuple(self.service.inputs), ctx.config.run.tick_ns,
+                                service_name)
+        except BaseException:
+            close_service(self.service)
+            raise
+
+    def outputs(self, on_tick: Callable[[int, int], None] | None = None) -> Iterator[Envelope]:
+        """Step the service through every tick; yield its outputs, sequenced as the runners
+        sequence them. `on_tick(k, ticks)` after each tick."""
+        service, feed = self.service, self.feed
+        sequencer = Sequencer(self.name)
+        try:
+            for k, t in enumerate(feed.ticks):
+                outs = service.step(t, feed.inboxes.get(t, []))
+                check_outputs(service, t, outs)
+                yield from sequencer.stamp(outs)
+                if on_tick is not None:
+                    on_tick(k, len(feed.ticks))
+        finally:
+            close_service(service)
+
+
 def rerun(path: Path, service_name: str, ctx: RunContext,
           on_tick: Callable[[int, int], None] | None = None,
           factory: Factory | None = None) -> Iterator[Envelope]:
-    """Step a fresh `service_name` of `ctx` (built by `factory`, else by the wiring table's)
-    through the recording's ticks; yield its outputs, sequenced as the runners sequence them."""
-    check_rerunnable(service_name)
-    service: Service = _fresh(service_name, ctx, factory)
-    feed = feed_of(path, tuple(service.inputs), ctx.config.run.tick_ns, service_name)
-    sequencer = Sequencer(service_name)
-    try:
-        for k, t in enumerate(feed.ticks):
-            outs = service.step(t, feed.inboxes.get(t, []))
-            check_outputs(service, t, outs)
-            yield from sequencer.stamp(outs)
-            if on_tick is not None:
-                on_tick(k, len(feed.ticks))
-    finally:
-        close_service(service)
+    """The outputs of `service_name` re-run on the recording at `path` (see `Rerun`)."""
+    return Rerun(path, service_name, ctx, factory).outputs(on_tick)
 
 
 # ---------------------------------------------------------------------------------------------
@@ -267,24 +287,23 @@ class RerunReport:
                 "topics": [t.to_json() for t in self.topics]}
 
 
-def rerun_to_recording(path: Path, service_name: str, ctx: RunContext, out: Path,
-                       metadata: dict[str, dict[str, str]], factory: Factory | None = None,
+def rerun_to_recording(run: Rerun, out: Path, metadata: dict[str, dict[str, str]],
                        keep: tuple[str, ...] = (),
                        on_tick: Callable[[int, int], None] | None = None) -> RerunReport:
-    """Re-run `service_name` on the recording at `path`, write everything it publishes to `out`
-    (with `metadata`), and compare it per topic with what the recorded instance published."""
-    comparison = Comparison(e for e in iter_envelopes(path) if e.publisher == service_name)
+    """Step `run` through its recording, write everything the service publishes to `out` (with
+    `metadata`), and compare it per topic with what the recorded instance published."""
+    comparison = Comparison(e for e in iter_envelopes(run.path) if e.publisher == run.name)
     kept: list[Envelope] = []
     writer = RecordingWriter(out, metadata)
     try:
-        for env in rerun(path, service_name, ctx, on_tick, factory):
+        for env in run.outputs(on_tick):
             writer.write(env)
             comparison.add(env)
             if env.topic in keep:
                 kept.append(env)
     finally:
         writer.close()
-    return RerunReport(service_name, comparison.finish(), kept)
+    return RerunReport(run.name, comparison.finish(), kept)
 
 
 # ---------------------------------------------------------------------------------------------
