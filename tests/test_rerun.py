@@ -166,3 +166,17 @@ def test_a_config_cannot_change_the_recorded_tick(runs, tmp_path):
                    str(tmp_path / "x.mcap"))
     _one_line_error(proc, "changes the tick")
     assert not (tmp_path / "x.mcap").exists()
+
+
+def test_rerun_writes_beside_its_input_and_replaces_only_when_told(runs, tmp_path):
+    mission = tmp_path / "m.mcap"
+    mission.write_bytes(runs["mission"].read_bytes())
+    proc = run_cli("rerun", str(mission), "mapper", timeout=300)
+    assert proc.returncode == 0, proc.stderr
+    default = tmp_path / "m.rerun-mapper.mcap"
+    assert f"will write {default}" in proc.stderr
+    assert read_metadata(default)["vmnav.run"]["command"].startswith("vmnav rerun ")
+    _one_line_error(run_cli("rerun", str(mission), "mapper"), "exists", "--force")
+    assert run_cli("rerun", str(mission), "mapper", "--force", timeout=300).returncode == 0
+    _one_line_error(run_cli("rerun", str(mission), "mapper", "--out", str(mission)),
+                    "is the input file")
