@@ -118,23 +118,12 @@ def rerun(
     the first that differs. With the same code and config every output is identical."""
     from vmnav.cli.main import _print_json
     from vmnav.cli.paths import derived_metadata
-    from vmnav.shared.analysis import recorded_config
-    from vmnav.shared.config import with_file
-    from vmnav.shared.errors import ConfigError, RecordingError
-    from vmnav.shared.offline import check_rerunnable
+    from vmnav.shared.offline import check_rerunnable, rerun_config
     from vmnav.shared.wiring import RunContext, spec
 
     check_rerunnable(service)
     factory_name, factory = _swapped_factory(service, swap or [])
-    cfg = recorded_config(file)
-    if cfg is None:
-        raise RecordingError(f"{file} has no vmnav.config metadata: not a vmnav run")
-    if config is not None:
-        recorded_tick = cfg.run.tick_ns
-        cfg = with_file(cfg, config)
-        if cfg.run.tick_ns != recorded_tick:
-            raise ConfigError(f"{config} changes the tick: a re-run steps on the recording's "
-                              f"ticks ({recorded_tick} ns)")
+    cfg = rerun_config(file, config)
     out_file = _claim_one(file, out_file, file.with_suffix(f".rerun-{service}.mcap"), force)
     factory_name = factory_name or spec(service).factory
     meta = derived_metadata(file, "rerun", cfg.to_json(), service=service, factory=factory_name,
@@ -154,7 +143,8 @@ def rerun(
                      "first_difference": None if first is None else {
                          "topic": first[0], "t_s": first[1].stamp_ns / 1e9,
                          "what": first[1].what}})
-    if expect_identical and first is not None:
+    if expect_identical and not report.identical:
+        assert first is not None
         console.print(f"[bold red]error:[/] the re-run of {service} differs from the recording "
                       f"(first on {first[0]} at {first[1].stamp_ns / 1e9:.1f} s)",
                       highlight=False, soft_wrap=True)

@@ -23,7 +23,9 @@ from pathlib import Path
 from typing import Any
 
 from vmnav.shared import topics
+from vmnav.shared.analysis import recorded_config
 from vmnav.shared.bus import Envelope, Sequencer, Service, close_service, wants
+from vmnav.shared.config import VmnavConfig, with_file
 from vmnav.shared.errors import ConfigError, RecordingError
 from vmnav.shared.lockstep import check_outputs
 from vmnav.shared.msgdiff import describe
@@ -96,6 +98,21 @@ def check_rerunnable(service_name: str) -> None:
     if s.sink:
         raise ConfigError(f"{service_name} publishes nothing: there are no outputs to re-run "
                           "and compare")
+
+
+def rerun_config(path: Path, overlay: Path | None = None) -> VmnavConfig:
+    """The config of a re-run: the recording's, with the values the `overlay` file (TOML or
+    JSON) sets replacing its own. The tick stays the recording's: the re-run steps on its ticks."""
+    cfg = recorded_config(path)
+    if cfg is None:
+        raise RecordingError(f"{path} has no vmnav.config metadata: not a vmnav run")
+    if overlay is None:
+        return cfg
+    changed = with_file(cfg, overlay)
+    if changed.run.tick_ns != cfg.run.tick_ns:
+        raise ConfigError(f"{overlay} changes the tick: a re-run steps on the recording's "
+                          f"ticks ({cfg.run.tick_ns} ns)")
+    return changed
 
 
 def _fresh(service_name: str, ctx: RunContext, factory: Factory | None) -> Service:
