@@ -180,3 +180,17 @@ def test_rerun_writes_beside_its_input_and_replaces_only_when_told(runs, tmp_pat
     assert run_cli("rerun", str(mission), "mapper", "--force", timeout=300).returncode == 0
     _one_line_error(run_cli("rerun", str(mission), "mapper", "--out", str(mission)),
                     "is the input file")
+
+
+def test_a_difference_is_named_by_its_first_field_and_both_values():
+    from vmnav.shared.messages import PlannedPath
+    from vmnav.shared.msgdiff import describe
+
+    a = PlannedPath(replan=1, kind="sd", waypoint=(9.5, 2.0), path=((0.0, 0.0), (9.5, 2.0)))
+    moved = a.model_copy(update={"path": ((0.0, 0.0), (9.5, 2.25))})
+    longer = a.model_copy(update={"path": (*a.path, (10.0, 2.0))})
+    assert describe(topics.PATH, a.encode(), a.encode()) == "identical"
+    what = describe(topics.PATH, a.encode(), moved.encode())
+    assert what == "path[1][1]: 2 recorded, 2.25 re-run"
+    what = describe(topics.PATH, a.encode(), longer.encode())
+    assert what == "path: 2 items recorded, 3 re-run"
