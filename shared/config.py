@@ -54,6 +54,10 @@ class ZenohConfig(_Section):
         "whether or not a subscriber outside the run has been heard of yet (a live viewer "
         "that must not miss the goal); off: only once one has"
     )
+    external: tuple[str, ...] = Field(
+        (), description="services the launcher does not start: it waits (run."
+        "startup_timeout_s) for each to join, run elsewhere as `vmnav service NAME`"
+    )
 
 
 class RecorderConfig(_Section):
@@ -349,10 +353,11 @@ class MapperConfig(_Section):
 class PlannerConfig(_Section):
     """The receding-horizon planner (paper Sec. IV-B, IV-C, Algorithm 1)."""
 
-    strategy: str = Field("vm", pattern="^(vm|vm-rel|sd|em)$", description="vm: the paper's "
+    strategy: str = Field("vm", pattern=r"^[A-Za-z0-9_.\-]+$", description="vm: the paper's "
                           "virtual-map utility; vm-rel: each crossed cell counted relative to "
                           "the map's best cell (length never a reward); sd: shortest distance; "
-                          "em: full belief propagation (the `em` section)")
+                          "em: full belief propagation (the `em` section); another name: a "
+                          "strategy installed under the `vmnav.strategies` entry points")
     d_sd_m: float = Field(25.0, gt=0, description="paper: shortest-distance action this far "
                           "along the A* path")
     n_sd: int = Field(1, ge=1, description="paper: N_sd = 1 (more: at 2 d_sd, 3 d_sd, ...)")
@@ -412,10 +417,15 @@ class EmConfig(_Section):
                                       "again) when its log det moves by more than this")
 
 
+ROUTES = ("explore", "goal1", "goal2", "goal3", "planner")
+"""What guidance follows (`mission.route`); `vmnav drive --route` takes all but the planner's."""
+
+
 class MissionConfig(_Section):
     world: str = Field("marina", description="built-in world name or a world .toml file")
-    route: str = Field("explore", description="'explore', 'goal1' / 'goal2' / 'goal3' (a "
-                       "straight line), or 'planner' (follow planner/path to the goal)")
+    route: str = Field("explore", pattern=f"^({'|'.join(ROUTES)})$",
+                       description="'explore', 'goal1' / 'goal2' / 'goal3' (a straight line), "
+                       "or 'planner' (follow planner/path to the goal)")
     goal: int = Field(0, ge=0, le=3, description="the world's goal 1, 2 or 3 a planned mission "
                       "heads for; 0: none")
     prior: Path | None = Field(None, description="the prior exploration recording a mission "
@@ -445,6 +455,10 @@ class VmnavConfig(BaseSettings):
     planner: PlannerConfig = PlannerConfig()
     em: EmConfig = EmConfig()
     mission: MissionConfig = MissionConfig()
+    services: dict[str, str] = Field(
+        default_factory=dict, description="swapped services: NAME = \"module:factory\" or the "
+        "name of a factory installed under the `vmnav.services` entry points (vmnav services)"
+    )
 
     def with_overrides(self, **sections: dict[str, Any]) -> VmnavConfig:
         """A copy with some fields of some sections replaced, validated."""

@@ -14,6 +14,7 @@ from vmnav.shared import __version__
 from vmnav.shared.config import VmnavConfig
 from vmnav.shared.errors import ConfigError
 from vmnav.shared.lockstep import RunResult, TickCallback, run_inproc
+from vmnav.shared.swaps import SWAPS_RECORD, check_names, check_swaps, swap_record
 from vmnav.shared.wiring import RunContext
 
 RUNNERS = ("zenoh", "inproc")
@@ -89,8 +90,17 @@ def launch(
 
         # a bad prior fails here, once; and its compact copy exists before the services read it
         load_prior(config.mission.prior)
-    ctx = RunContext(run_id, config, services, recording,
-                     run_metadata(config, runner, graph, run_id, command))
+    bare = RunContext(run_id, config, services, recording)
+    check_names(config.zenoh.external, services, "--external")
+    if config.zenoh.external and runner != "zenoh":
+        raise ConfigError("--external: only a Zenoh run can wait for a service started "
+                          "elsewhere; use --runner zenoh")
+    check_swaps(bare)  # before any process starts (its trial builds read the prior)
+    metadata = run_metadata(config, runner, graph, run_id, command)
+    swaps = swap_record(bare)
+    if swaps:
+        metadata[SWAPS_RECORD] = swaps
+    ctx = RunContext(run_id, config, services, recording, metadata)
     if runner == "inproc":
         return run_inproc(ctx, on_tick)
     from vmnav.shared.zenoh_runner import run_zenoh

@@ -6,15 +6,14 @@ build only the services a run needs, and services never import each other.
 
 from __future__ import annotations
 
-import importlib
 import json
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
 
 from vmnav.shared.bus import Service
 from vmnav.shared.config import VmnavConfig, config_from_json
 from vmnav.shared.errors import ConfigError
+from vmnav.shared.plugins import SERVICES_GROUP, load
 
 CLOCK_MASTER_PHASE = 0
 WORKER_PHASE = 1
@@ -113,13 +112,20 @@ def graph(name: str) -> tuple[str, ...]:
         raise ConfigError(f"unknown run graph {name!r}; known: {', '.join(GRAPHS)}") from None
 
 
+def factory_ref(name: str, config: VmnavConfig) -> str:
+    """What builds service `name` in a run: its swap in `config.services`, else the table's."""
+    return config.services.get(name) or spec(name).factory
+
+
 def build(name: str, ctx: RunContext) -> Service:
-    """Import and call the factory of service `name`."""
-    module, func = spec(name).factory.split(":")
-    factory: Any = getattr(importlib.import_module(module), func)
+    """Import and call the factory of service `name` (swapped or not: `factory_ref`)."""
+    ref = factory_ref(name, ctx.config)
+    what = f"the factory of service {name!r}"
+    factory = load(ref, SERVICES_GROUP, what).factory
     service = factory(name=name, ctx=ctx)
     if not isinstance(service, Service):
-        raise ConfigError(f"factory of {name!r} did not return a Service")
+        raise ConfigError(f"{what} ({ref}) returned {type(service).__name__}, not a Service "
+                          "(name, inputs, outputs and step(t_ns, inbox); shared/bus.py)")
     return service
 
 

@@ -289,9 +289,15 @@ class ZenohBackend:
         limit = self.ctx.config.run.startup_timeout_s
         self.deadline = time.monotonic() + limit
         want = set(self.ctx.services)
-        self._wait(lambda: want <= self.ready, str, lambda: (
-            f"services did not come up within {limit:.0f} s: "
-            + ", ".join(sorted(want - self.ready))))
+        self._wait(lambda: want <= self.ready, str, lambda: self._not_up(want - self.ready))
+
+    def _not_up(self, missing: set[str]) -> str:
+        limit = self.ctx.config.run.startup_timeout_s
+        external = sorted(missing & set(self.ctx.config.zenoh.external))
+        if external:
+            return (f"{', '.join(external)} did not join within {limit:.0f} s (--external: "
+                    "start it with vmnav service NAME, as the launcher said)")
+        return f"services did not come up within {limit:.0f} s: " + ", ".join(sorted(missing))
 
     # -- watching the self-clocked run
 
@@ -376,8 +382,12 @@ def run_zenoh(
             log_dir = log_dir or base / ".logs" / ctx.run_id  # beside the run's recording
             log_dir.mkdir(parents=True, exist_ok=True)
             for name in ctx.services:
-                logs[name] = log_dir / f"{name}.log"
-                procs[name] = _spawn(name, ctx, endpoint, logs[name])
+                if name not in zcfg.external:
+                    logs[name] = log_dir / f"{name}.log"
+                    procs[name] = _spawn(name, ctx, endpoint, logs[name])
+        for name in zcfg.external:
+            print(f"waiting for {name} to join (up to {ctx.config.run.startup_timeout_s:g} s): "
+                  f"run `{join_command(name, ctx, endpoint)}`", file=sys.stderr, flush=True)
         backend.wait_ready()
         with frozen_heap():
             return backend.run(on_tick)
@@ -387,6 +397,16 @@ def run_zenoh(
         _reap(procs)
         queryable.undeclare()
         session.close()
+
+
+def join_command(name: str, ctx: RunContext, endpoint: str | None) -> str:
+    """The command that joins service `name` to the run from elsewhere (`--external NAME`)."""
+    cmd = f"vmnav service {name} --namespace {ctx.run_id}"
+    if endpoint:
+        cmd += f" --connect {endpoint}"
+    if ctx.config.zenoh.config_file:
+        cmd += f" --zenoh-config {ctx.config.zenoh.config_file}"
+    return cmd
 
 
 def _spawn(name: str, ctx: RunContext, endpoint: str, log: Path) -> subprocess.Popen[bytes]:

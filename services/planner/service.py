@@ -10,7 +10,7 @@ import numpy as np
 from vmnav.services.mapper.service import params_of
 from vmnav.services.planner.core import Planner
 from vmnav.services.planner.em import EmParams
-from vmnav.services.planner.strategies import make_strategy
+from vmnav.services.planner.strategies import STRATEGIES, make_strategy, plugin_strategy
 from vmnav.shared.config import VmnavConfig
 from vmnav.shared.wiring import RunContext
 from vmnav.shared.world import load_world
@@ -38,8 +38,12 @@ def em_params(config: VmnavConfig) -> EmParams:
 
 
 def make(name: str, ctx: RunContext) -> Planner:
+    """The planner of a run, with its strategy: built in, or installed (`vmnav.strategies`)."""
     cfg = ctx.config.planner
-    em = em_params(ctx.config) if cfg.strategy == "em" else None
-    strategy = make_strategy(cfg.strategy, cfg.alpha_per_m, cfg.utility_step_m, em)
+    if cfg.strategy in STRATEGIES:
+        em = em_params(ctx.config) if cfg.strategy == "em" else None
+        strategy = make_strategy(cfg.strategy, cfg.alpha_per_m, cfg.utility_step_m, em)
+    else:
+        strategy = plugin_strategy(cfg.strategy, ctx.config)
     world = load_world(ctx.config.mission.world)
     return Planner(name, cfg, strategy, world.bounds_m, ctx.seed)

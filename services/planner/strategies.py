@@ -7,6 +7,9 @@
 - `em`: full belief propagation along every candidate (em.py), U = - sum over the map of
   log det Sigma_v' - alpha * length.
 
+Another strategy comes from an installed package: an entry point in the `vmnav.strategies` group
+(shared/plugins.py) names a factory called with the run's `VmnavConfig`; `--planner NAME` picks it.
+
 Every strategy reports its terms (uncertainty, length) for its candidates; `sd` reports what the
 virtual map would have said of its path, so a recording shows that too.
 """
@@ -26,6 +29,7 @@ from vmnav.shared.messages import OccupancyGrid, PoseGraph
 
 if TYPE_CHECKING:
     from vmnav.services.planner.em import EmParams
+    from vmnav.shared.config import VmnavConfig
 
 
 @dataclass(frozen=True)
@@ -87,6 +91,30 @@ class ShortestDistanceStrategy:
 STRATEGIES = ("vm", "vm-rel", "sd", "em")
 
 
+def known_strategies() -> tuple[str, ...]:
+    """The built-in strategies, then those installed packages declare (`vmnav.strategies`)."""
+    from vmnav.shared.plugins import STRATEGIES_GROUP, installed
+
+    return STRATEGIES + tuple(sorted(n for n in installed(STRATEGIES_GROUP)
+                                     if n not in STRATEGIES))
+
+
+def plugin_strategy(name: str, config: VmnavConfig) -> Strategy:
+    """An installed strategy: its `vmnav.strategies` entry point called with the run's config."""
+    from vmnav.shared.plugins import STRATEGIES_GROUP, installed, load
+
+    if name not in installed(STRATEGIES_GROUP):
+        raise ConfigError(f"unknown planner strategy {name!r}; use one of "
+                          f"{', '.join(known_strategies())}")
+    strategy = load(name, STRATEGIES_GROUP, f"planner strategy {name!r}").factory(config)
+    missing = [a for a in ("name", "requires", "uses_revisits", "score")
+               if not hasattr(strategy, a)]
+    if missing:
+        raise ConfigError(f"planner strategy {name!r} returned {type(strategy).__name__}, "
+                          f"which lacks {', '.join(missing)} (the Strategy interface)")
+    return strategy
+
+
 def make_strategy(name: str, alpha_per_m: float, step_m: float,
                   em: EmParams | None = None) -> Strategy:
     if name in ("vm", "vm-rel"):
@@ -99,7 +127,8 @@ def make_strategy(name: str, alpha_per_m: float, step_m: float,
         from vmnav.services.planner.em import EmStrategy
 
         return EmStrategy(em)
-    raise ConfigError(f"unknown planner strategy {name!r}; use one of {', '.join(STRATEGIES)}")
+    raise ConfigError(f"unknown planner strategy {name!r}; use one of "
+                      f"{', '.join(known_strategies())}")
 
 
 def choose(scored: Sequence[Scored]) -> int:
