@@ -141,14 +141,14 @@ def claim_priors(worlds: list[str]) -> None:
     from vmnav.cli.paths import Output
 
     claim_outputs([Output(exploration_path(w, 0), False, "--world") for w in worlds
-            if not exploration_path(w, 0).exists()], False)
+                   if not exploration_path(w, 0).exists()], False)
 
 
 def check_planner(value: str) -> str:
-    from vmnav.services.planner.strategies import STRATEGIES
+    from vmnav.services.planner.strategies import known_strategies
 
-    if value not in STRATEGIES:
-        raise typer.BadParameter(f"choose one of {', '.join(STRATEGIES)}")
+    if value not in known_strategies():
+        raise typer.BadParameter(f"choose one of {', '.join(known_strategies())}")
     return value
 
 
@@ -156,14 +156,24 @@ PlannerOpt = Annotated[str, typer.Option("--planner", callback=check_planner,
                                          help="vm: virtual-map utility (the paper's); "
                                          "vm-rel: its cells counted relative to the map's best "
                                          "cell; sd: shortest distance; em: belief propagation "
-                                         "per candidate (the paper's EM baseline)")]
+                                         "per candidate (the paper's EM baseline); or "
+                                         "an installed strategy (vmnav services)")]
+
+
+SwapOpt = Annotated[list[str] | None, typer.Option(
+    "--swap", metavar="NAME=FACTORY", help="build service NAME with FACTORY: module:factory or "
+    "an installed plugin's name (vmnav services); repeatable"
+    + dflt("none: the config's [services]"))]
+ExternalOpt = Annotated[list[str] | None, typer.Option(
+    "--external", metavar="NAME", help="zenoh runner: start every service but NAME and wait "
+    "for NAME to join, run elsewhere as vmnav service NAME; repeatable" + dflt("none"))]
 
 
 FileArg = Annotated[Path, typer.Argument(help="an MCAP recording")]
 
 
 def zenoh_session(mode: str, listen: list[str], connect: list[str],
-                   zenoh_config: Path | None):  # type: ignore[no-untyped-def]
+                  zenoh_config: Path | None):  # type: ignore[no-untyped-def]
     from vmnav.shared.zenoh_runner import open_session, session_config
 
     return open_session(session_config(mode, listen, connect, zenoh_config))

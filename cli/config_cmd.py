@@ -37,6 +37,9 @@ def _leaves(model: BaseModel, prefix: str = ""):  # type: ignore[no-untyped-def]
         key = f"{prefix}{name}"
         if isinstance(value, BaseModel):
             yield from _leaves(value, key + ".")
+        elif isinstance(value, dict) and value:  # [services]: one row per swapped service
+            for k, v in value.items():
+                yield f"{key}.{k}", v, field.description or ""
         else:
             yield key, value, field.description or ""
 

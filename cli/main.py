@@ -60,6 +60,7 @@ def _root(
 app.command(rich_help_panel="Run")(run.demo)
 app.command(rich_help_panel="Worlds")(worlds.worlds)
 app.command("config", rich_help_panel="Worlds")(worlds.config_command)
+app.command(rich_help_panel="Worlds")(worlds.services)
 app.command(rich_help_panel="Run")(run.drive)
 app.command(rich_help_panel="Run")(run.explore)
 app.command(rich_help_panel="Run")(run.mission)
@@ -263,7 +264,9 @@ def main() -> None:
     try:
         app()
     except VmnavError as exc:
-        console.print(f"[red]error:[/] {exc}", highlight=False, soft_wrap=True)
+        from rich.markup import escape
+
+        console.print(f"[red]error:[/] {escape(str(exc))}", highlight=False, soft_wrap=True)
         sys.exit(1)
     except KeyboardInterrupt:
         console.print("interrupted")

@@ -2,14 +2,16 @@
 
 from __future__ import annotations
 
+from dataclasses import dataclass
 from pathlib import Path
-from typing import Annotated
+from typing import Annotated, Any
 
 import typer
 
 from vmnav.cli.common import (
     ConfigOpt,
     EnvArg,
+    ExternalOpt,
     ForceOpt,
     JsonSummaryOpt,
     MaxSimOpt,
@@ -18,6 +20,7 @@ from vmnav.cli.common import (
     RunnerOpt,
     SeedOpt,
     SpawnOpt,
+    SwapOpt,
     ZenohConfigOpt,
     claim_outputs,
     console,
@@ -29,6 +32,93 @@ from vmnav.cli.common import (
     run_with_progress,
 )
 from vmnav.cli.live import FoxgloveOpt
+
+
+@dataclass
+class RunCommand:
+    """What every run command does around its run: the config from the file and the flags, the
+    recording's path (checked before the work starts), and the launch with a progress bar, with
+    the swapped and the external services applied to the config it launches."""
+
+    runner: str
+    seed: int
+    config: Path | None
+    run_id: str | None = None
+    zenoh_config: Path | None = None
+    spawn: bool = True
+    swaps: list[str] | None = None
+    external: list[str] | None = None
+
+    def __post_init__(self) -> None:
+        """What can be checked before any work (an exploration first, say): the syntax and
+        the names of the swaps and external services, and that each factory imports."""
+        from vmnav.shared.errors import ConfigError
+        from vmnav.shared.plugins import SERVICES_GROUP, load
+        from vmnav.shared.swaps import check_names, parse_swap
+        from vmnav.shared.wiring import SERVICES
+
+        self.swapped = dict(parse_swap(s) for s in self.swaps or [])
+        check_names(self.swapped, tuple(SERVICES), "--swap")
+        for name, ref in self.swapped.items():
+            load(ref, SERVICES_GROUP, f"--swap {name}")
+        check_names(self.external or [], tuple(SERVICES), "--external")
+        if self.external and self.runner != "zenoh":
+            raise ConfigError("--external: only a Zenoh run can wait for a service started "
+                              "elsewhere; use --runner zenoh")
+
+    def load(self, max_sim_time: float, **sections: dict[str, Any]) -> Any:
+        """The run's config: the file, then the flags (`sections`: the command's own)."""
+        from vmnav.shared.config import load_config
+
+        zenoh = {"config_file": self.zenoh_config} if self.zenoh_config else {}
+        return load_config(self.config, run={"seed": self.seed, "max_sim_time_s": max_sim_time},
+                           zenoh=zenoh, **sections)
+
+    def recording(self, record: Path | None, default: str, force: bool) -> Path:
+        """The recording to write: `record`, else `default` in recordings/; claimed unless the
+        services run elsewhere (--attach: the recorder writes there)."""
+        from vmnav.cli.paths import Output
+
+        path = record or Path("recordings") / default
+        if self.spawn:
+            claim_outputs([Output(path, record is not None, "--record")], force)
+        return path
+
+    def _apply(self, services: tuple[str, ...], cfg: Any) -> Any:
+        """`cfg` with the swaps and the external services of the command line."""
+        from vmnav.shared.swaps import check_names
+
+        check_names(self.swapped, services, "--swap")
+        check_names(self.external or [], services, "--external")
+        over: dict[str, Any] = {"services": self.swapped} if self.swapped else {}
+        if self.external:
+            over["zenoh"] = {"external": tuple(self.external)}
+        return cfg.with_overrides(**over) if over else cfg
+
+    def check(self, services: tuple[str, ...], cfg: Any) -> None:
+        """Check the swaps as the run will (each swapped service built once), before its files
+        are announced: an error is then the only line."""
+        from vmnav.shared.swaps import check_swaps
+        from vmnav.shared.wiring import RunContext
+
+        check_swaps(RunContext("check", self._apply(services, cfg), services))
+
+    def launch(self, graph_name: str, services: tuple[str, ...], cfg: Any, runner: str,
+               record: Path, run_id: str | None = None, spawn: bool = True,
+               command: str | None = None) -> Any:
+        """A launcher (shared/missions.py's `Launcher`) that runs with the swaps and the
+        external services of the command line."""
+        return run_with_progress(graph_name, services, self._apply(services, cfg), runner,
+                                 record, run_id, spawn, command)
+
+    def run(self, graph_name: str, services: tuple[str, ...], cfg: Any, record: Path) -> Any:
+        """The run's result, or None when it ran attached (said so here)."""
+        result = self.launch(graph_name, services, cfg, self.runner, record, self.run_id,
+                             self.spawn)
+        if not self.spawn:
+            console.print(f"run {self.run_id or graph_name} finished; the recorder wrote {record}")
+            return None
+        return result
 
 
 def demo(
@@ -46,21 +136,15 @@ def demo(
     """Drive a toy plant to its target with a toy controller, recorded: a check in seconds that
     the bus, the runners and the recorder work here (the vehicle pipeline: vmnav drive, explore,
     mission)."""
-    from vmnav.cli.paths import Output
-    from vmnav.shared.config import load_config
     from vmnav.shared.recording import inspect as inspect_recording
     from vmnav.shared.recording import payload_digest
     from vmnav.shared.wiring import graph
 
-    cfg = load_config(config, run={"seed": seed, "max_sim_time_s": max_sim_time},
-                      zenoh={"config_file": zenoh_config} if zenoh_config else {})
-    named = record is not None
-    record = record or Path("recordings") / f"demo-{seed}.mcap"
-    if spawn:  # attached: the recorder runs elsewhere and writes there
-        claim_outputs([Output(record, named, "--record")], force)
-    result = run_with_progress("toy", graph("toy"), cfg, runner, record, run_id, spawn)
-    if not spawn:
-        console.print(f"run {run_id or 'toy'} finished; the recorder wrote {record}")
+    cmd = RunCommand(runner, seed, config, run_id, zenoh_config, spawn)
+    cfg = cmd.load(max_sim_time)
+    record = cmd.recording(record, f"demo-{seed}.mcap", force)
+    result = cmd.run("toy", graph("toy"), cfg, record)
+    if result is None:
         return
     info = inspect_recording(record)
     status = result.status
@@ -82,9 +166,19 @@ def demo(
         print_json(summary)
 
 
+def _check_route(value: str) -> str:
+    from vmnav.shared.config import ROUTES
+
+    routes = [r for r in ROUTES if r != "planner"]  # the planner's route is vmnav mission's
+    if value not in routes:
+        raise typer.BadParameter(f"use {', '.join(routes[:-1])} or {routes[-1]}")
+    return value
+
+
 def drive(
     env: EnvArg,
-    route: Annotated[str, typer.Option(help="explore: the world's exploration route; goal1, "
+    route: Annotated[str, typer.Option(callback=_check_route,
+                                       help="explore: the world's exploration route; goal1, "
                                        "goal2, goal3: a straight line from the start")]
     = "explore",
     pose_source: Annotated[str, typer.Option(help="truth: guidance on sim/truth, no SLAM; slam: "
@@ -101,12 +195,13 @@ def drive(
     spawn: SpawnOpt = True,
     force: ForceOpt = False,
     foxglove: FoxgloveOpt = None,
+    swap: SwapOpt = None,
+    external: ExternalOpt = None,
 ) -> None:
     """Drive a route of ENV in closed loop (sim + guidance/control) and record it; report the
     cross-track error and how far plain dead reckoning (DVL + IMU) drifts from the truth."""
     import numpy as np
 
-    from vmnav.cli.paths import Output
     from vmnav.services.control.service import route_of
     from vmnav.shared.analysis import (
         cross_track_errors,
@@ -114,28 +209,21 @@ def drive(
         error_at_distance,
         load_run,
     )
-    from vmnav.shared.config import load_config
     from vmnav.shared.wiring import graph
     from vmnav.shared.world import load_world
 
-    if route not in ("explore", "goal1", "goal2", "goal3"):
-        raise typer.BadParameter("use explore, goal1, goal2 or goal3", param_hint="--route")
     if pose_source not in ("truth", "slam"):
         raise typer.BadParameter("use truth or slam", param_hint="--pose-source")
+    cmd = RunCommand(runner, seed, config, run_id, zenoh_config, spawn, swap, external)
     source = "slam/pose" if pose_source == "slam" else "sim/truth"
-    cfg = load_config(config, run={"seed": seed, "max_sim_time_s": max_sim_time},
-                      mission={"world": env, "route": route},
-                      control={"pose_source": source},
-                      zenoh={"config_file": zenoh_config} if zenoh_config else {})
+    cfg = cmd.load(max_sim_time, mission={"world": env, "route": route},
+                   control={"pose_source": source})
     name = Path(env).stem
-    named = record is not None
-    record = record or Path("recordings") / f"drive-{name}-{seed}.mcap"
-    if spawn:
-        claim_outputs([Output(record, named, "--record")], force)
     services = graph("explore" if pose_source == "slam" else "drive")
-    result = run_with_progress("drive", services, cfg, runner, record, run_id, spawn)
-    if not spawn:
-        console.print(f"run {run_id or 'drive'} finished; the recorder wrote {record}")
+    cmd.check(services, cfg)
+    record = cmd.recording(record, f"drive-{name}-{seed}.mcap", force)
+    result = cmd.run("drive", services, cfg, record)
+    if result is None:
         return
     run = load_run(record)
     world = load_world(env)
@@ -166,16 +254,19 @@ def drive(
         print_json(summary)
 
 
-def _explore(env: str, seed: int, out_file: Path, runner: str, max_sim_time: float,
-             config: Path | None) -> dict:  # type: ignore[type-arg]
+def _explore(env: str, seed: int, out_file: Path, cmd: RunCommand,
+             max_sim_time: float) -> dict:  # type: ignore[type-arg]
     """Run the exploration of ENV and report its SLAM against the recorded truth."""
     from vmnav.shared.missions import run_exploration
 
     # the command that makes this exploration by itself (a mission may be running it first)
-    command = (f"vmnav explore {env} --seed {seed} --record {out_file} --runner {runner} "
-               f"--max-sim-time {max_sim_time:g}" + (f" --config {config}" if config else ""))
-    summary, report = run_exploration(env, seed, out_file, runner, max_sim_time, config,
-                                      run_with_progress, command)
+    command = (f"vmnav explore {env} --seed {seed} --record {out_file} --runner {cmd.runner} "
+               f"--max-sim-time {max_sim_time:g}"
+               + (f" --config {cmd.config}" if cmd.config else "")
+               + "".join(f" --swap {s}" for s in cmd.swaps or [])
+               + "".join(f" --external {s}" for s in cmd.external or []))
+    summary, report = run_exploration(env, seed, out_file, cmd.runner, max_sim_time, cmd.config,
+                                      cmd.launch, command)
     state = ending(summary["state"], summary["stop_reason"])
     worst = (f"worst accepted loop {report.worst_loop_error_m:.2f} m off the truth"
              if report.loops_accepted else "no loop accepted")
@@ -195,23 +286,27 @@ def explore(
     seed: SeedOpt = 0,
     out_file: Annotated[Path | None,
                         record_opt("explore-ENV-SEED.mcap in recordings/, the prior a "
-                                    "mission looks for")] = None,
+                                   "mission looks for")] = None,
     runner: RunnerOpt = "zenoh",
     max_sim_time: MaxSimOpt = 3600.0,
     config: ConfigOpt = None,
     json_out: JsonSummaryOpt = False,
     force: ForceOpt = False,
     foxglove: FoxgloveOpt = None,
+    swap: SwapOpt = None,
+    external: ExternalOpt = None,
 ) -> None:
     """The prior exploration: drive ENV's exploration route with sonar SLAM in the loop, record
     it, and report SLAM against the recorded truth. Guidance steers on the truth, as the paper's
     teleoperated explorations did (SLAM sees only the sensors; `mission.explore_steer_on = "slam"`
     steers on its estimate). The marina's route is 2.3 km, about 38 minutes simulated."""
-    from vmnav.cli.paths import Output
+    from vmnav.shared.missions import explore_config
+    from vmnav.shared.wiring import graph
 
-    path = out_file or exploration_path(env, seed)
-    claim_outputs([Output(path, out_file is not None, "--record")], force)
-    summary = _explore(env, seed, path, runner, max_sim_time, config)
+    cmd = RunCommand(runner, seed, config, swaps=swap, external=external)
+    cmd.check(graph("explore"), explore_config(env, seed, max_sim_time, config))
+    path = cmd.recording(out_file, exploration_path(env, seed).name, force)
+    summary = _explore(env, seed, path, cmd, max_sim_time)
     if json_out:
         print_json(summary)
 
@@ -244,13 +339,13 @@ def mission(
     prior: Annotated[Path | None, typer.Option(
         help="the prior exploration recording"
         + dflt("explore-ENV-SEED.mcap in recordings/; when it is missing, a full "
-                "exploration (vmnav explore) runs first: about 24 min simulated, minutes of "
-                "wall time"))]
+               "exploration (vmnav explore) runs first: about 24 min simulated, minutes of "
+               "wall time"))]
     = None,
     runner: RunnerOpt = "zenoh",
     record: Annotated[Path | None,
                       record_opt("mission-ENV-GOAL-PLANNER-SEED.mcap in recordings/, and "
-                                  "its PNG beside it")] = None,
+                                 "its PNG beside it")] = None,
     max_sim_time: MaxSimOpt = 1800.0,
     config: ConfigOpt = None,
     json_out: JsonSummaryOpt = False,
@@ -259,15 +354,19 @@ def mission(
     spawn: SpawnOpt = True,
     force: ForceOpt = False,
     foxglove: FoxgloveOpt = None,
+    swap: SwapOpt = None,
+    external: ExternalOpt = None,
 ) -> None:
     """Plan and drive to a goal of ENV under uncertainty, starting SLAM and the virtual map from
     a prior exploration; record it, draw it (PNG beside the recording) and report it.
 
     Exits 0 when the goal is reached, 1 when the mission failed or ran out of time."""
     from vmnav.cli.paths import Output
-    from vmnav.shared.missions import run_mission
+    from vmnav.shared.missions import mission_config, run_mission
     from vmnav.shared.prior import load_prior
+    from vmnav.shared.wiring import graph
 
+    cmd = RunCommand(runner, seed, config, run_id, zenoh_config, spawn, swap, external)
     _check_goal_in_world(env, goal)
     name = Path(env).stem
     named = record is not None
@@ -282,17 +381,20 @@ def mission(
         if not prior.exists():
             console.print(f"no exploration of {name} with seed {seed} yet: exploring first "
                           f"({prior}; --prior F starts from another one)")
-            _explore(env, seed, prior, runner, 3600.0, config)
+            # the prior a later mission reuses: explored with the built-in services
+            _explore(env, seed, prior, RunCommand(runner, seed, config), 3600.0)
     with console.status(f"reading the prior {prior}"):
         loaded = load_prior(prior)
     if loaded.world is not None and Path(loaded.world).stem != name:
         raise typer.BadParameter(f"{prior} explored {Path(loaded.world).stem}, not {name}",
                                  param_hint="--prior")
     if not explore_first:
+        cmd.check(graph("mission"), mission_config(env, goal, planner, seed, prior, max_sim_time,
+                                                   config, zenoh_config))
         claim_outputs(outputs, force)
     title = f"{name}, goal {goal}, {planner} planner, seed {seed}"
     outcome = run_mission(env, goal, planner, seed, prior, runner, record, max_sim_time, config,
-                          zenoh_config, run_id, spawn, run_with_progress,
+                          zenoh_config, run_id, spawn, cmd.launch,
                           lambda rec, trace: _draw_mission(rec, env, trace, title))
     result, wall, summary, report = outcome.result, outcome.wall_s, outcome.summary, outcome.report
     if summary is None or report is None:

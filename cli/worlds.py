@@ -72,3 +72,51 @@ def config_command(
     for r in rows:
         table.add_row(*(show(r["value"]) if h == "value" else r[h] for h in heads))
     out.print(table)
+
+
+def services(
+    json_out: Annotated[bool, typer.Option("--json", help="print JSON")] = False,
+) -> None:
+    """The services a run is built from and the planner strategies, built in and installed
+    (entry points vmnav.services, vmnav.strategies): the names --swap NAME=... and --planner
+    take."""
+    from vmnav.services.planner.strategies import STRATEGIES
+    from vmnav.shared.plugins import SERVICES_GROUP, STRATEGIES_GROUP, installed, package_of
+    from vmnav.shared.wiring import CLOCK_MASTER_PHASE, SERVICES
+
+    def role(spec) -> str:  # type: ignore[no-untyped-def]
+        return ("clock master" if spec.phase == CLOCK_MASTER_PHASE else
+                "sink" if spec.sink else "worker")
+
+    def plugins(group: str) -> list[dict[str, str]]:
+        return [{"name": n, "factory": ep.value, "package": package_of(ep)}
+                for n, ep in sorted(installed(group).items())]
+
+    data = {
+        "services": [{"name": s.name, "factory": s.factory, "role": role(s)}
+                     for s in SERVICES.values()],
+        "installed_services": plugins(SERVICES_GROUP),
+        "strategies": list(STRATEGIES),
+        "installed_strategies": plugins(STRATEGIES_GROUP),
+    }
+    if json_out:
+        print_json(data)
+        return
+    table = Table(box=box.SIMPLE_HEAD, title="services (--swap NAME=module:factory or "
+                  "NAME=PLUGIN)", title_justify="left")
+    for head in ("name", "factory", "role / package"):
+        table.add_column(head, overflow="fold", no_wrap=head != "role / package")
+    for s in data["services"]:
+        table.add_row(s["name"], s["factory"], s["role"])
+    for p in data["installed_services"]:
+        table.add_row(p["name"], p["factory"], f"plugin: {p['package']}")
+    out.print(table)
+    table = Table(box=box.SIMPLE_HEAD, title="planner strategies (--planner NAME)",
+                  title_justify="left")
+    for head in ("name", "factory", "from"):
+        table.add_column(head, overflow="fold", no_wrap=head != "from")
+    for name in data["strategies"]:
+        table.add_row(name, "vmnav.services.planner.strategies:make_strategy", "built in")
+    for p in data["installed_strategies"]:
+        table.add_row(p["name"], p["factory"], f"plugin: {p['package']}")
+    out.print(table)
