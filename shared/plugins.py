@@ -15,6 +15,8 @@ A package declares them in its pyproject.toml:
 from __future__ import annotations
 
 import importlib
+import os
+import sys
 from dataclasses import dataclass
 from importlib.metadata import EntryPoint, entry_points, packages_distributions, version
 from typing import Any
@@ -85,6 +87,11 @@ def load(ref: str, group: str, what: str) -> Loaded:
 
 
 def _import(module: str, attr: str, what: str) -> Any:
+    """`module.attr`, the module imported as `python -m` finds it: from the current directory
+    too (last, so installed packages come first), as the Zenoh service processes, started with
+    `python -m` in the launcher's directory, will."""
+    if os.getcwd() not in sys.path:
+        sys.path.append(os.getcwd())
     try:
         mod = importlib.import_module(module)
     except Exception as exc:  # whatever the module raises on import, said in one line

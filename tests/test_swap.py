@@ -217,3 +217,14 @@ def test_a_swap_of_a_service_the_run_lacks(tmp_path):
     config.write_text('[services]\nsonar = "x:y"\n')
     _one_line_error(vmnav("drive", POOL, "--runner", "inproc", "--record", str(tmp_path / "d"),
                           "--config", str(config)), "[services] 'sonar': unknown service")
+
+
+def test_an_external_service_that_never_joins(tmp_path):
+    env = dict(_env(), VMNAV_RUN__STARTUP_TIMEOUT_S="3")
+    proc = subprocess.run([*VMNAV, "drive", POOL, "--runner", "zenoh", "--external", "control",
+                           "--record", str(tmp_path / "d.mcap"), "--max-sim-time", "5"],
+                          capture_output=True, text=True, timeout=120, env=env)
+    assert proc.returncode == 1 and "Traceback" not in proc.stderr
+    assert "waiting for control to join (up to 3 s): run `vmnav service control" in proc.stderr
+    assert proc.stderr.strip().splitlines()[-1].startswith(
+        "error: control did not join within 3 s")
