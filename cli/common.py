@@ -163,7 +163,7 @@ PlannerOpt = Annotated[str, typer.Option("--planner", callback=check_planner,
 SwapOpt = Annotated[list[str] | None, typer.Option(
     "--swap", metavar="NAME=FACTORY", help="build service NAME with FACTORY: module:factory or "
     "an installed plugin's name (vmnav services); repeatable"
-    + dflt("none: the config's [services]"))]
+    + dflt("none: the config's \\[services]"))]
 ExternalOpt = Annotated[list[str] | None, typer.Option(
     "--external", metavar="NAME", help="zenoh runner: start every service but NAME and wait "
     "for NAME to join, run elsewhere as vmnav service NAME; repeatable" + dflt("none"))]
