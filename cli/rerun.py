@@ -116,7 +116,7 @@ def rerun(
     delivered them, to a fresh (or swapped) instance, write its outputs to a recording, and
     compare them per topic with the recorded ones: how many are identical, how many differ, and
     the first that differs. With the same code and config every output is identical."""
-    from vmnav.cli.main import _print_json
+    from vmnav.cli.common import print_json as _print_json
     from vmnav.cli.paths import derived_metadata
     from vmnav.shared.offline import check_rerunnable, rerun_config
     from vmnav.shared.wiring import RunContext, spec
@@ -167,7 +167,8 @@ def replan(
     planner, write the new planner outputs to a recording, and compare every replan's decision
     with the recorded one. With the recorded planner and config they must all be equal (exit 1
     if not); with another planner the table shows where it would have chosen differently."""
-    from vmnav.cli.main import _check_planner, _print_json
+    from vmnav.cli.common import check_planner as _check_planner
+    from vmnav.cli.common import print_json as _print_json
     from vmnav.cli.paths import derived_metadata
     from vmnav.shared import topics
     from vmnav.shared.analysis import recorded_config
@@ -228,7 +229,7 @@ def vmap(
     it as a recording with map/virtual, and draw it."""
     import numpy as np
 
-    from vmnav.cli.main import _claim
+    from vmnav.cli.common import claim_outputs as _claim
     from vmnav.cli.paths import Output, derived_metadata, guard_input
     from vmnav.cli.plots import plot_virtual_map
     from vmnav.shared.analysis import build_virtual_map

@@ -15,7 +15,6 @@ compares it, message by message per topic, with what the recorded instance publi
 
 from __future__ import annotations
 
-import importlib
 from collections import defaultdict, deque
 from collections.abc import Callable, Iterable, Iterator
 from dataclasses import dataclass, field
@@ -65,27 +64,20 @@ def feed_of(path: Path, inputs: tuple[str, ...], tick_ns: int, exclude_publisher
 
 
 def load_factory(text: str) -> Factory:
-    """The service factory named `module:function` (a module on the Python path)."""
-    module, sep, func = text.partition(":")
-    if not sep or not module or not func:
-        raise ConfigError(f"factory {text!r}: write it as module:function")
-    try:
-        loaded = importlib.import_module(module)
-    except ImportError as exc:
-        raise ConfigError(f"factory {text!r}: module {module!r} does not import ({exc})") from None
-    factory = getattr(loaded, func, None)
-    if not callable(factory):
-        raise ConfigError(f"factory {text!r}: module {module!r} has no function {func!r}")
-    return factory  # type: ignore[no-any-return]
+    """The service factory `text` names: `module:function`, or an installed `vmnav.services`
+    entry point (shared/plugins.py, the same resolution a live run's --swap uses)."""
+    from vmnav.shared.plugins import SERVICES_GROUP, load
+
+    return load(text, SERVICES_GROUP, f"factory {text!r}").factory  # type: ignore[no-any-return]
 
 
 def parse_swap(text: str) -> tuple[str, str]:
-    """(service name, factory) of a `NAME=module:function` swap."""
-    name, sep, factory = text.partition("=")
-    if not sep or not name or not factory:
-        raise ConfigError(f"--swap {text!r}: write it as NAME=module:function")
+    """(service name, factory) of a `NAME=factory` swap (shared/swaps.py)."""
+    from vmnav.shared.swaps import parse_swap as parse
+
+    name, ref = parse(text)
     spec(name)  # an unknown service name fails here
-    return name, factory
+    return name, ref
 
 
 def check_rerunnable(service_name: str) -> None:

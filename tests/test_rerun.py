@@ -147,7 +147,7 @@ def test_a_swapped_service_is_compared_with_the_recorded_one(runs, tmp_path):
     (("mapper", "--swap", "mapper=no_such_module:make"), ("does not import",)),
     (("mapper", "--swap", "mapper=tests.rerun_doubles:not_a_service"),
      ("did not return a Service",)),
-    (("mapper", "--swap", "mapper"), ("NAME=module:function",)),
+    (("mapper", "--swap", "mapper"), ("NAME=module:factory",)),
 ], ids=["clock-master", "unknown", "sink", "swap-another", "no-module", "not-a-service",
         "bad-swap"])
 def test_rerun_errors_are_one_line(runs, tmp_path, args, needles):
