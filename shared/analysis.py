@@ -15,6 +15,7 @@ from shapely.geometry import LineString, Point
 
 from vmnav.shared import topics
 from vmnav.shared.config import VmnavConfig, config_from_json
+from vmnav.shared.geometry import arc_lengths, polyline_length
 from vmnav.shared.recording import iter_envelopes, read_metadata
 
 
@@ -26,7 +27,7 @@ class Track:
 
     @property
     def length_m(self) -> float:
-        return float(np.hypot(*np.diff(self.xy, axis=0).T).sum()) if len(self.xy) > 1 else 0.0
+        return polyline_length(self.xy)
 
 
 @dataclass
@@ -105,7 +106,7 @@ def dead_reckoning_error(run: RunData) -> tuple[np.ndarray, np.ndarray]:
         return np.zeros(0), np.zeros(0)
     dr = dead_reckoning(run.dvl, run.imu, run.truth.xy[0])
     idx = np.clip(np.searchsorted(run.truth.stamps_ns, run.dvl[:, 0]), 0, len(run.truth.xy) - 1)
-    along = np.concatenate([[0.0], np.cumsum(np.hypot(*np.diff(run.truth.xy, axis=0).T))])
+    along = arc_lengths(run.truth.xy)
     return along[idx], np.hypot(*(dr - run.truth.xy[idx]).T)
 
 
@@ -248,7 +249,7 @@ def mission_trace(path: Path, allow_truncated: bool = False,
             cov.append(m["covariance"])
     s = np.array(stamps, dtype=np.int64)
     truth = _truth_pose_at(run, s) if len(s) else np.zeros((0, 3))
-    along = np.concatenate([[0.0], np.cumsum(np.hypot(*np.diff(run.truth.xy, axis=0).T))])
+    along = arc_lengths(run.truth.xy)
     idx = np.clip(np.searchsorted(run.truth.stamps_ns, s), 0, max(len(along) - 1, 0))
     return MissionTrace(s, along[idx] if len(along) else np.zeros(len(s)),
                         np.array(est, dtype=float).reshape(-1, 3),

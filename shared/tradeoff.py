@@ -35,6 +35,7 @@ from scipy.sparse.csgraph import dijkstra
 from shapely import STRtree, points
 
 from vmnav.shared.errors import VmnavError
+from vmnav.shared.geometry import segment_lengths
 from vmnav.shared.world import XY, World
 
 CELL_M = 1.0
@@ -152,7 +153,7 @@ def tradeoffs(world: World, sonar_range_m: float, clearance_m: float) -> list[Go
             if not math.isfinite(dist[g]):
                 raise TradeoffError(f"world {world.name}: no {route} from the start to {what} {xy}")
         cells = np.array(_path(pred_free, s, g))
-        seg = np.hypot(*np.diff(grid.centres(cells), axis=0).T)
+        seg = segment_lengths(grid.centres(cells))
         weight = 0.5 * (open_water[cells[:-1]].astype(float) + open_water[cells[1:]])
         out.append(GoalTradeoff(float(dist_free[g]), float((seg * weight).sum() / seg.sum()),
                                 float(dist_band[g]), grid.centres(cells),

@@ -26,6 +26,7 @@ import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
 
 from vmnav.shared.errors import VmnavError
+from vmnav.shared.geometry import arc_lengths, segment_lengths
 
 WORLDS_DIR = Path(__file__).with_name("worlds")
 
@@ -97,8 +98,7 @@ class Bents(_Model):
     def centers(self) -> list[XY]:
         pts = np.asarray(self.path, dtype=float)
         seg = np.diff(pts, axis=0)
-        seg_len = np.hypot(seg[:, 0], seg[:, 1])
-        cum = np.concatenate([[0.0], np.cumsum(seg_len)])
+        seg_len, cum = segment_lengths(pts), arc_lengths(pts)
         offsets = (np.arange(self.piles_per_bent) - (self.piles_per_bent - 1) / 2) \
             * self.pile_spacing_m
         out: list[XY] = []

@@ -15,7 +15,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from vmnav.shared.geometry import wrap_angle
+from vmnav.shared.geometry import arc_lengths, segment_lengths, wrap_angle
 
 
 @dataclass(frozen=True)
@@ -36,9 +36,8 @@ class PurePursuit:
     def set_path(self, waypoints: np.ndarray) -> None:
         """A new path; progress restarts at its beginning."""
         self.points = np.asarray(waypoints, dtype=float).reshape(-1, 2)
-        seg = np.diff(self.points, axis=0)
-        self.seg_len = np.hypot(seg[:, 0], seg[:, 1])
-        self.cum = np.concatenate([[0.0], np.cumsum(self.seg_len)])
+        self.seg_len = segment_lengths(self.points)
+        self.cum = arc_lengths(self.points)
         self.length = float(self.cum[-1])
         self.progress = 0.0
 

@@ -28,6 +28,7 @@ import numpy as np
 from scipy.spatial import cKDTree
 
 from vmnav.services.mapper import sci
+from vmnav.shared.geometry import covariance_to_map
 from vmnav.shared.messages import OccupancyGrid, PoseGraph, VirtualMap
 
 FREE, OCCUPIED, UNKNOWN = 0, 1, -1
@@ -67,12 +68,6 @@ def classify(occupancy: OccupancyGrid, resolution_m: float, occupied_percent: in
     classes[free] = FREE
     classes[occupied] = OCCUPIED
     return classes, occupancy.origin_xy
-
-
-def _world_cov(theta: float, body: np.ndarray) -> np.ndarray:
-    c, s = math.cos(theta), math.sin(theta)
-    R = np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
-    return R @ body @ R.T
 
 
 def observed_cells(pose: tuple[float, float, float], classes: np.ndarray,
@@ -196,7 +191,7 @@ class Fusion:
             cells, h1, ind_new = cells[sel], h1[sel], ind_new[sel]
         if len(cells) == 0:
             return
-        d_new = _dependent(h1, _world_cov(theta, np.reshape(body_cov, (3, 3))))
+        d_new = _dependent(h1, covariance_to_map(theta, np.reshape(body_cov, (3, 3))))
         # a first observation replaces the prior, later ones are fused by split CI (compiled)
         sci.fuse_into(self.dep, self.ind, self.observed, cells, d_new, ind_new, sci.WEIGHTS)
 
@@ -337,10 +332,7 @@ class IncrementalMap:
         lengths, cells, a, b, ind = self._stack(keys, poses, remember)
         starts = np.concatenate([[0], np.cumsum(lengths)]).astype(np.int64)
         theta = np.array([q[2] for q in poses], dtype=float)
-        c, s = np.cos(theta), np.sin(theta)
-        R = np.zeros((len(theta), 3, 3))
-        R[:, 0, 0], R[:, 0, 1], R[:, 1, 0], R[:, 1, 1], R[:, 2, 2] = c, -s, s, c, 1.0
-        world = R @ covariances @ R.transpose(0, 2, 1)
+        world = covariance_to_map(theta, covariances)
         sci.fuse_keyframes(fusion.dep, fusion.ind, fusion.observed, starts, cells, a, b, ind,
                            np.ascontiguousarray(world), only, sci.WEIGHTS)
 

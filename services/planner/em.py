@@ -46,8 +46,9 @@ from vmnav.services.mapper.builder import (
 )
 from vmnav.services.planner.propagation import Propagator
 from vmnav.services.planner.strategies import Beliefs, Scored
-from vmnav.services.planner.utility import Terms, path_length, samples_of
+from vmnav.services.planner.utility import Terms, samples_of
 from vmnav.shared import topics
+from vmnav.shared.geometry import polyline_length
 from vmnav.shared.messages import Factor, OccupancyGrid, PoseGraph
 
 
@@ -314,7 +315,7 @@ class EmStrategy:
         snap = self._map.update(base, keys, all_poses, covs)
         counted = self._counted()
         changed = int(np.count_nonzero((snap.logdet != base.logdet) & counted))
-        terms = Terms(float(snap.logdet[counted].sum()), path_length(path), changed)
+        terms = Terms(float(snap.logdet[counted].sum()), polyline_length(path), changed)
         return Evaluation(prediction, covs, snap, terms,
                           -terms.uncertainty - p.alpha_per_m * terms.length_m)
 

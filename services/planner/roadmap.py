@@ -20,6 +20,7 @@ from scipy import ndimage, sparse
 from scipy.spatial import cKDTree
 
 from vmnav.services.planner.astar import Graph
+from vmnav.shared.geometry import arc_lengths
 from vmnav.shared.messages import OccupancyGrid
 
 
@@ -95,7 +96,7 @@ def polyline_samples(path: np.ndarray, step_m: float) -> np.ndarray:
     path = np.asarray(path, dtype=float).reshape(-1, 2)
     if len(path) == 1:
         return path
-    cum = np.concatenate([[0.0], np.cumsum(np.hypot(*np.diff(path, axis=0).T))])
+    cum = arc_lengths(path)
     s = np.union1d(np.arange(0.0, cum[-1], step_m), cum)
     return np.column_stack([np.interp(s, cum, path[:, 0]), np.interp(s, cum, path[:, 1])])
 

@@ -19,9 +19,10 @@ from typing import TYPE_CHECKING, Protocol
 
 import numpy as np
 
-from vmnav.services.planner.utility import CostMap, Terms, path_length, utility
+from vmnav.services.planner.utility import CostMap, Terms, utility
 from vmnav.shared import topics
 from vmnav.shared.errors import ConfigError
+from vmnav.shared.geometry import polyline_length
 from vmnav.shared.messages import OccupancyGrid, PoseGraph
 
 if TYPE_CHECKING:
@@ -80,7 +81,7 @@ class ShortestDistanceStrategy:
         if beliefs.costmap is not None:
             terms = beliefs.costmap.terms_of(paths, self.step_m)
         else:
-            terms = [Terms(0.0, path_length(p), 0) for p in paths]
+            terms = [Terms(0.0, polyline_length(p), 0) for p in paths]
         return [Scored(t, -t.length_m) for t in terms]
 
 

@@ -32,10 +32,6 @@ class Terms:
     cells: int
 
 
-def path_length(path: np.ndarray) -> float:
-    return float(np.hypot(*np.diff(np.asarray(path, dtype=float), axis=0).T).sum())
-
-
 def samples_of(paths: Sequence[np.ndarray], step_m: float
                ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Points along every polyline, every `step_m` of its arc length, and its vertices: (points

@@ -10,6 +10,7 @@ from __future__ import annotations
 import gtsam
 import numpy as np
 
+from vmnav.shared.geometry import covariance_to_map
 from vmnav.shared.messages import Factor, PoseGraph
 
 X = gtsam.symbol_shorthand.X
@@ -46,9 +47,7 @@ def rebuild(graph: PoseGraph) -> tuple[gtsam.NonlinearFactorGraph, gtsam.Values]
 
 def world_covariance(pose: gtsam.Pose2, body_cov: np.ndarray) -> np.ndarray:
     """Pose2 covariance from GTSAM's body frame to `map` (x, y rotated by the heading)."""
-    c, s = np.cos(pose.theta()), np.sin(pose.theta())
-    R = np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
-    return R @ body_cov @ R.T
+    return covariance_to_map(pose.theta(), body_cov)
 
 
 class Backend:
