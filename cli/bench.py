@@ -366,6 +366,7 @@ def bench_planner(worlds: list[str], positions: int, console: Console) -> dict[s
     from vmnav.services.planner.strategies import make_strategy
     from vmnav.shared import topics
     from vmnav.shared.bus import Envelope
+    from vmnav.shared.geometry import polyline_length
     from vmnav.shared.messages import Goal, PoseEstimate
     from vmnav.shared.prior import load_prior
     from vmnav.shared.world import load_world
@@ -385,7 +386,7 @@ def bench_planner(worlds: list[str], positions: int, console: Console) -> dict[s
         prior = load_prior(prior_of(world_name, console))
         vmap = build(prior.graph, prior.occupancy, params_of(cfg), 0)
         route = np.array(world.explore, dtype=float)
-        length = float(np.hypot(*np.diff(route, axis=0).T).sum())
+        length = polyline_length(route)
         starts = [point_along(route, s)[:2]
                   for s in np.linspace(0, length, positions + 2)[1:-1]]
         graphs = [_graph_with_vehicle(prior.graph, p, heading, cfg) for p, heading in starts]
@@ -408,8 +409,7 @@ def bench_planner(worlds: list[str], positions: int, console: Console) -> dict[s
                                 x_m=gx, y_m=gy, tolerance_m=world.goal_tolerance_m)),
                                 Envelope.wrap(topics.SLAM_OCCUPANCY, 0, prior.occupancy),
                                 Envelope.wrap(topics.VIRTUAL_MAP, 0, vmap)]
-                        planner.goal = Goal(x_m=gx, y_m=gy, tolerance_m=world.goal_tolerance_m)
-                        planner.current, planner.finished, planner.visited = None, False, []
+                        planner.set_goal(Goal(x_m=gx, y_m=gy, tolerance_m=world.goal_tolerance_m))
                         outs = planner.step(k, [e for e in inbox if e.topic in planner.inputs])
                         for e in outs:
                             if e.topic == topics.timing("planner"):

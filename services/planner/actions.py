@@ -15,20 +15,22 @@ import numpy as np
 from sklearn.cluster import KMeans
 from threadpoolctl import threadpool_limits
 
+from vmnav.shared.geometry import arc_lengths, polyline_length, segment_lengths
+
 
 @dataclass(frozen=True)
 class Action:
     kind: str  # "sd" or "pr"
     xy: tuple[float, float]
     heading_rad: float  # sd: along the path; pr: facing its cluster
+    along_m: float = 0.0  # sd: the target's arc length along the shortest path; pr: unused
 
 
 def point_along(path: np.ndarray, distance_m: float) -> tuple[np.ndarray, float, int]:
     """(point, heading, segment index) `distance_m` along the polyline, clamped to its end."""
     path = np.asarray(path, dtype=float)
     seg = np.diff(path, axis=0)
-    lengths = np.hypot(seg[:, 0], seg[:, 1])
-    cum = np.concatenate([[0.0], np.cumsum(lengths)])
+    lengths, cum = segment_lengths(path), arc_lengths(path)
     if len(lengths) == 0:
         return path[0], 0.0, 0
     s = min(max(distance_m, 0.0), cum[-1])
@@ -39,11 +41,11 @@ def point_along(path: np.ndarray, distance_m: float) -> tuple[np.ndarray, float,
 
 def shortest_distance_actions(path: np.ndarray, d_sd_m: float, n_sd: int) -> list[Action]:
     """N_sd targets at d_sd, 2 d_sd, ... along the shortest path; the goal when it is nearer."""
-    length = float(np.hypot(*np.diff(path, axis=0).T).sum())
+    length = polyline_length(path)
     out: list[Action] = []
     for i in range(1, n_sd + 1):
         xy, heading, _ = point_along(path, i * d_sd_m)
-        out.append(Action("sd", (float(xy[0]), float(xy[1])), heading))
+        out.append(Action("sd", (float(xy[0]), float(xy[1])), heading, min(i * d_sd_m, length)))
         if i * d_sd_m >= length:
             break
     return out

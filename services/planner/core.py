@@ -22,7 +22,6 @@ path of kind "none" with the failure's code and reason, and stops.
 
 from __future__ import annotations
 
-import math
 import time
 from collections.abc import Iterator, Sequence
 from contextlib import contextmanager
@@ -139,6 +138,12 @@ class Planner:
         self.finished = False
         self._fresh_map = False
 
+    def set_goal(self, goal: Goal) -> None:
+        """Plan to `goal` from now on: what the planner held for a goal before (the path it
+        follows, the places it revisited, a failure) goes; the roadmap and the maps stay."""
+        self.goal = goal
+        self.current, self.finished, self.visited = None, False, []
+
     # -- the step
 
     def step(self, t_ns: int, inbox: Sequence[Envelope]) -> list[Envelope]:
@@ -150,7 +155,7 @@ class Planner:
             elif env.topic == topics.VIRTUAL_MAP:
                 self.costmap = CostMap(env.decode())
             elif env.topic == topics.GOAL:
-                self.goal = env.decode()
+                self.set_goal(env.decode())
             elif env.topic == topics.SLAM_GRAPH:
                 self.graph = env.decode()
         if self.finished or self.goal is None or self.pose is None or self.occupancy is None:
@@ -284,9 +289,8 @@ class Planner:
                 f"({len(self.roadmap.xy)} milestones, {cfg.clearance_m:g} m clearance)")
         options: list[Option] = []
         for a in act.shortest_distance_actions(sd.points, cfg.d_sd_m, cfg.n_sd):
-            along = self._along(sd.points, np.array(a.xy))
-            final = along >= sd.length_m - 1e-9
-            options.append(Option(a, sd.points, act.cut_at(sd.points, along), final))
+            final = a.along_m >= sd.length_m - 1e-9
+            options.append(Option(a, sd.points, act.cut_at(sd.points, a.along_m), final))
         with watch.time("actions"):
             revisits = self._place_revisiting(here, sd.points)
         for a in revisits:
@@ -299,22 +303,6 @@ class Planner:
             options.append(Option(a, np.vstack([first.points, rest.points[1:]]), first.points,
                                   False))
         return options
-
-    @staticmethod
-    def _along(path: np.ndarray, point: np.ndarray) -> float:
-        """Arc length of the polyline up to its point closest to `point`."""
-        seg = np.diff(path, axis=0)
-        lengths = np.hypot(seg[:, 0], seg[:, 1])
-        cum = np.concatenate([[0.0], np.cumsum(lengths)])
-        best, best_d = 0.0, math.inf
-        for i in range(len(seg)):
-            if lengths[i] == 0:
-                continue
-            f = float(np.clip(np.dot(point - path[i], seg[i]) / lengths[i] ** 2, 0.0, 1.0))
-            d = float(np.hypot(*(path[i] + f * seg[i] - point)))
-            if d < best_d - 1e-9:
-                best, best_d = cum[i] + f * lengths[i], d
-        return best
 
     def _place_revisiting(self, here: np.ndarray, sd_path: np.ndarray) -> list[act.Action]:
         cfg = self.cfg
