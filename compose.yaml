@@ -2,11 +2,13 @@
 #
 #   docker compose up                 # runs the toy demo as run "compose"
 #   VMNAV_RUN_ID=trial7 docker compose up
-#   docker compose --profile drive up # the AUV: sim + guidance/control, launched by `vmnav drive`
+#   docker compose --profile drive up # the AUV: sim + mission + guidance/control, launched by
+#                                     # `vmnav drive`
 #   docker compose --profile mission up
-#                                     # a mission (sim, slam, mapper, planner, control) on the
-#                                     # prior ./recordings/explore-marina-0.mcap (make it first
-#                                     # with `vmnav explore marina`), launched by `vmnav mission`
+#                                     # a mission (sim, slam, mapper, mission, planner, control)
+#                                     # on the prior ./recordings/explore-marina-0.mcap (make it
+#                                     # first with `vmnav explore marina`), launched by
+#                                     # `vmnav mission`
 #   docker compose --profile dask up --scale dask-worker=4
 #                                     # a Dask cluster for `vmnav experiment run OUT_DIR
 #                                     # --scheduler tcp://127.0.0.1:8786` on the host (the
@@ -59,7 +61,7 @@ services:
     command: ["vmnav", "service", "recorder", "--namespace", "${VMNAV_RUN_ID:-compose}",
               "--zenoh-config", "/etc/vmnav/zenoh.json5"]
 
-  # the AUV (docker compose --profile drive up): sim, guidance/control and the recorder above
+  # the AUV (docker compose --profile drive up): sim, mission, guidance/control and the recorder
   drive-launcher:
     <<: *vmnav
     profiles: [drive]
@@ -79,7 +81,14 @@ services:
     command: ["vmnav", "service", "control", "--namespace", "${VMNAV_RUN_ID:-compose}",
               "--zenoh-config", "/etc/vmnav/zenoh.json5"]
 
-  # a mission (docker compose --profile mission up): the services below, sim, control, recorder
+  mission:
+    <<: *vmnav
+    profiles: [drive, mission]
+    command: ["vmnav", "service", "mission", "--namespace", "${VMNAV_RUN_ID:-compose}",
+              "--zenoh-config", "/etc/vmnav/zenoh.json5"]
+
+  # a mission (docker compose --profile mission up): the services below, sim, mission, control,
+  # recorder
   mission-launcher:
     <<: *vmnav
     profiles: [mission]

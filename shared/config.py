@@ -418,6 +418,8 @@ class MissionConfig(_Section):
                        "straight line), or 'planner' (follow planner/path to the goal)")
     goal: int = Field(0, ge=0, le=3, description="the world's goal 1, 2 or 3 a planned mission "
                       "heads for; 0: none")
+    goals: tuple[int, ...] = Field((), description="the world's goals a planned mission visits "
+                                   "in this order, e.g. [3, 1]; empty: `goal` alone")
     prior: Path | None = Field(None, description="the prior exploration recording a mission "
                                "starts SLAM and the virtual map from")
     explore_steer_on: str = Field("truth", pattern="^(truth|slam)$", description="what guidance "

@@ -21,6 +21,7 @@ import base64
 import dataclasses
 import json
 from dataclasses import dataclass, field
+from enum import StrEnum
 from functools import cache
 from typing import Annotated, Any, ClassVar, Literal, NamedTuple, Self
 
@@ -297,6 +298,16 @@ class Setpoint(JsonMessage):
     yaw_rate_radps: float
 
 
+class GuidanceProgress(JsonMessage):
+    """How far guidance has got along the path it follows, every tick it steers: `done` when
+    the vehicle is at the path's end (within the goal tolerance), `path_end_xy` that end."""
+
+    SCHEMA_NAME: ClassVar[str] = "vmnav.GuidanceProgress"
+    remaining_m: float
+    done: bool
+    path_end_xy: tuple[float, float]
+
+
 # ---------------------------------------------------------------------------------------------
 # SLAM
 
@@ -549,19 +560,37 @@ class PlannedPath(JsonMessage):
     failure: str = ""  # kind "none": the failure's code, e.g. "no_path" (planner/failures.py)
 
 
-class MissionStatus(JsonMessage):
-    """The supervisor's view of the mission, every tick."""
+class MissionState(StrEnum):
+    """Where a mission is: starting (no estimate yet), running, then reached (its last goal) or
+    failed; the last two are terminal: the run ends after the tick that publishes one."""
 
+    STARTING = "starting"
+    RUNNING = "running"
+    REACHED = "reached"
+    FAILED = "failed"
+
+    @property
+    def terminal(self) -> bool:
+        return self in (MissionState.REACHED, MissionState.FAILED)
+
+
+class MissionStatus(JsonMessage):
+    """The mission supervisor's view of the run, every tick. `state` reads as a plain string
+    equal to a `MissionState` value."""
+
+    model_config = ConfigDict(JsonMessage.model_config, use_enum_values=True)
     SCHEMA_NAME: ClassVar[str] = "vmnav.MissionStatus"
-    state: Literal["starting", "running", "reached", "failed"]
+    state: Annotated[MissionState, WithJsonSchema(
+        {"enum": [s.value for s in MissionState], "title": "State", "type": "string"})]
     distance_m: float
     distance_to_goal_m: float
     reason: str = ""
     uncertainty: float = -1.0  # det(Sigma_x)^(1/3) of the estimate steered on; -1: none
+    goal_index: int = 0  # the goal headed for, in the mission's sequence of goals (0: the first)
 
     @property
     def terminal(self) -> bool:
-        return self.state in ("reached", "failed")
+        return MissionState(self.state).terminal
 
 
 class Timing(JsonMessage):

@@ -20,6 +20,7 @@ SONAR = "sensors/sonar"
 THRUST = "control/thrust"
 SETPOINT = "control/setpoint"
 SLAM_POSE = "slam/pose"
+PROGRESS = "control/progress"
 SLAM_GRAPH = "slam/graph"
 SLAM_SCAN = "slam/scan"
 SLAM_OCCUPANCY = "slam/occupancy"
@@ -48,6 +49,7 @@ _TYPES: dict[str, type] = {
     THRUST: m.Thrust,
     SETPOINT: m.Setpoint,
     SLAM_POSE: m.PoseEstimate,
+    PROGRESS: m.GuidanceProgress,
     SLAM_GRAPH: m.PoseGraph,
     SLAM_SCAN: m.KeyframeScan,
     SLAM_OCCUPANCY: m.OccupancyGrid,

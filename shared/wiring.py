@@ -43,6 +43,7 @@ SERVICES: dict[str, ServiceSpec] = {
         ServiceSpec("slam", "vmnav.services.slam.service:make"),
         ServiceSpec("mapper", "vmnav.services.mapper.service:make"),
         ServiceSpec("planner", "vmnav.services.planner.service:make"),
+        ServiceSpec("mission", "vmnav.services.mission.service:make"),
     )
 }
 
@@ -50,11 +51,11 @@ GRAPHS: dict[str, tuple[str, ...]] = {
     # the foundation's demo: a toy plant driven to a target by a toy controller, recorded
     "toy": ("toy-plant", "toy-controller", "recorder"),
     # the AUV driven along a route on a chosen pose source (`vmnav drive`)
-    "drive": ("sim", "control", "recorder"),
+    "drive": ("sim", "mission", "control", "recorder"),
     # the prior exploration: the route driven on SLAM's pose (`vmnav explore`)
-    "explore": ("sim", "slam", "control", "recorder"),
+    "explore": ("sim", "slam", "mission", "control", "recorder"),
     # a mission: SLAM and the virtual map from a prior, the planner steering (`vmnav mission`)
-    "mission": ("sim", "slam", "mapper", "planner", "control", "recorder"),
+    "mission": ("sim", "slam", "mapper", "mission", "planner", "control", "recorder"),
     # six services for `vmnav bench bus`
     "bench": ("toy-plant", "toy-controller", "toy-load-1", "toy-load-2", "toy-load-3", "recorder"),
 }

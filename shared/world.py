@@ -25,7 +25,8 @@ from typing import Annotated, Any, Literal
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
 
-from vmnav.shared.errors import VmnavError
+from vmnav.shared.config import MissionConfig
+from vmnav.shared.errors import ConfigError, VmnavError
 from vmnav.shared.geometry import arc_lengths, segment_lengths
 
 WORLDS_DIR = Path(__file__).with_name("worlds")
@@ -190,6 +191,24 @@ class World(_Model):
         if number not in (1, 2, 3):
             raise WorldError(f"world {self.name} has goals 1, 2 and 3, not {number}")
         return self.goals[number - 1]
+
+
+def route_of(world: World, mission: MissionConfig) -> np.ndarray:
+    """The polyline guidance follows in a run. 'explore': the world's exploration route;
+    'goalN': straight from the start to goal N; 'planner': stay at the start until planner/path
+    says where to go (to mission.goal, or to each of mission.goals in turn)."""
+    start = (world.start.x_m, world.start.y_m)
+    if mission.route == "planner":
+        if mission.goal not in (1, 2, 3) and not mission.goals:
+            raise ConfigError("mission.route 'planner' needs mission.goal 1, 2 or 3")
+        return np.array([start], dtype=float)
+    if mission.route == "explore":
+        return np.array(world.explore, dtype=float)
+    if mission.route in ("goal1", "goal2", "goal3"):
+        return np.array([start, world.goal(int(mission.route[-1]))], dtype=float)
+    raise ConfigError(
+        f"mission.route {mission.route!r}: use 'explore', 'goal1', 'goal2', 'goal3' or 'planner'"
+    )
 
 
 def builtin_worlds() -> list[str]:

@@ -27,6 +27,7 @@ def sample_messages() -> dict[str, object]:
                                    bearings_rad=(-1.1, 1.1), image=bytes(range(6))),
         topics.THRUST: m.Thrust(surge_n=100.0, sway_n=0.0, yaw_nm=-5.0),
         topics.SETPOINT: m.Setpoint(surge_mps=1.0, sway_mps=0.0, yaw_rate_radps=0.05),
+        topics.PROGRESS: m.GuidanceProgress(remaining_m=4.5, done=False, path_end_xy=(9.5, 2.0)),
         topics.SLAM_POSE: m.PoseEstimate(x_m=1.0, y_m=2.0, yaw_rad=0.1, covariance=cov),
         topics.SLAM_GRAPH: m.PoseGraph(
             keys=(0, 1), stamps_ns=(0, 5_000_000_000), poses=((0, 0, 0), (3, 0, 0.1)),
@@ -46,7 +47,8 @@ def sample_messages() -> dict[str, object]:
             m.Candidate(kind="sd", waypoint=(9.5, 2.0), heading_rad=0.2, path=path,
                         uncertainty=-12.0, length_m=10.0, utility=-18.0),)),
         topics.PATH: m.PlannedPath(replan=1, kind="sd", waypoint=(9.5, 2.0), path=path),
-        topics.STATUS: m.MissionStatus(state="running", distance_m=12.0, distance_to_goal_m=80.0),
+        topics.STATUS: m.MissionStatus(state="running", distance_m=12.0, distance_to_goal_m=80.0,
+                                       goal_index=1),
         topics.timing("planner"): m.Timing(name="utility", wall_s=0.0012),
         topics.BENCH_BLOB: m.Blob(index=3, data=b"\x00\xff" * 8),
         **viz_samples(),

@@ -82,6 +82,27 @@ def test_mission_records_the_planner_and_follows_it(missions):
     assert len(first.keys) > 20 and len(prior_graph) > 5
 
 
+def test_a_mission_heads_for_several_goals_in_turn(prior, tmp_path):
+    """mission.goals [1, 2]: the mission service hands goal 2 to the planner once goal 1 is
+    reached, and the planner plans afresh for it."""
+    cfg = load_config(run={"max_sim_time_s": 300.0}, planner={"strategy": "sd"},
+                      mission={"world": POOL, "route": "planner", "goals": [1, 2],
+                               "prior": str(prior)})
+    path = tmp_path / "two-goals.mcap"
+    result = launch("mission", graph("mission"), cfg, "inproc", path)
+    assert result.status is not None and result.status.state == "reached"
+    assert result.status.goal_index == 1
+    goals = [e.decode() for e in iter_envelopes(path) if e.topic == topics.GOAL]
+    assert [(g.x_m, g.y_m) for g in goals] == [(70.0, 10.0), (70.0, 35.0)]
+    paths = [e.decode() for e in iter_envelopes(path) if e.topic == topics.PATH]
+    assert [p.trigger for p in paths].count("start") == 2
+    assert [p.final for p in paths].count(True) >= 2
+    truth = np.array([(e.decode().x_m, e.decode().y_m) for e in iter_envelopes(path)
+                      if e.topic == topics.SIM_TRUTH])
+    for goal in ((70.0, 10.0), (70.0, 35.0)):
+        assert np.hypot(*(truth - goal).T).min() < 4.0
+
+
 def test_replan_reproduces_the_recorded_decisions(missions, tmp_path):
     _, path = missions["inproc"]
     out = tmp_path / "again.mcap"

@@ -1,2 +1,1 @@
-"""Guidance and control: pure pursuit along the current path, PID on velocities, and the mission
-supervisor that reports how the run is going."""
+"""Guidance and control: pure pursuit along the current path, PID on velocities."""

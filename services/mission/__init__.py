@@ -1,0 +1,1 @@
+"""Mission supervision: the goals a run heads for, in order, and how the run is going."""
