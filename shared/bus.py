@@ -1,5 +1,5 @@
-"""The step contract (DESIGN.md, "The step contract"): envelopes, the `Service` protocol and the
-lockstep inbox that both runners share.
+"""The step contract (docs/DESIGN.md, "The step contract"): envelopes, the `Service` protocol and
+the lockstep inbox that both runners share.
 
 A service is a state machine driven by simulated time. At tick t every service receives, ordered by
 (stamp, topic, publisher, sequence), everything published since its last step on the topics it

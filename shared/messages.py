@@ -1,4 +1,4 @@
-"""Typed messages for every topic of DESIGN.md, each with its schema beside it.
+"""Typed messages for every topic of docs/DESIGN.md, each with its schema beside it.
 
 Two kinds of message:
 

@@ -1,5 +1,6 @@
-"""The prior a mission starts from (DESIGN.md, "Runs and recordings"): the last `slam/graph`, every
-keyframe's `slam/scan` and the last `slam/occupancy` of an exploration recording.
+"""The prior a mission starts from (docs/DESIGN.md, "Runs and recordings"): the last
+`slam/graph`, every keyframe's `slam/scan` and the last `slam/occupancy` of an exploration
+recording.
 
 Finding those means reading the whole recording (a 24-minute exploration is some 250 MB of
 sonar images: tens of seconds), and every process of a mission that needs the prior (the

@@ -327,7 +327,7 @@ def read_metadata(path: Path) -> dict[str, dict[str, str]]:
 def payload_digest(path: Path, include_timing: bool = False) -> str:
     """SHA-256 over (topic, stamp, publisher, seq, payload) of every message, in stamp order.
 
-    Timing topics carry wall-clock figures and are excluded unless asked for (DESIGN.md).
+    Timing topics carry wall-clock figures and are excluded unless asked for (docs/DESIGN.md).
     """
     envs = [e for e in iter_envelopes(path) if include_timing or not topics.is_timing(e.topic)]
     envs.sort(key=Envelope.order_key)

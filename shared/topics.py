@@ -1,4 +1,5 @@
-"""Every topic name of vmnav and the message type it carries (DESIGN.md, "Topics and messages").
+"""Every topic name of vmnav and the message type it carries (docs/DESIGN.md, "Topics and
+messages").
 
 Topic names are relative (`sensors/dvl`). On Zenoh they live under the run namespace
 (`vmnav/<run_id>/sensors/dvl`); in MCAP they are channels named `/sensors/dvl`.
@@ -19,8 +20,8 @@ IMU = "sensors/imu"
 SONAR = "sensors/sonar"
 THRUST = "control/thrust"
 SETPOINT = "control/setpoint"
-SLAM_POSE = "slam/pose"
 PROGRESS = "control/progress"
+SLAM_POSE = "slam/pose"
 SLAM_GRAPH = "slam/graph"
 SLAM_SCAN = "slam/scan"
 SLAM_OCCUPANCY = "slam/occupancy"
@@ -48,8 +49,8 @@ _TYPES: dict[str, type] = {
     SONAR: m.SonarImage,
     THRUST: m.Thrust,
     SETPOINT: m.Setpoint,
-    SLAM_POSE: m.PoseEstimate,
     PROGRESS: m.GuidanceProgress,
+    SLAM_POSE: m.PoseEstimate,
     SLAM_GRAPH: m.PoseGraph,
     SLAM_SCAN: m.KeyframeScan,
     SLAM_OCCUPANCY: m.OccupancyGrid,

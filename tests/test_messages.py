@@ -13,7 +13,7 @@ from vmnav.shared import topics
 
 
 def sample_messages() -> dict[str, object]:
-    """One realistic message for every topic of DESIGN.md's table."""
+    """One realistic message for every topic of docs/DESIGN.md's table."""
     cov = (0.1, 0.0, 0.0, 0.0, 0.1, 0.0, 0.0, 0.0, 0.01)
     grid = np.array([[-1, 0, 50, 100], [-1, -1, 10, 90], [0, 0, 0, 100]], dtype=np.int8)
     path = ((0.0, 0.0), (5.0, 1.0), (9.5, 2.0))
