@@ -24,7 +24,8 @@ def test_bench_mission_reports_both_runners_and_all_processes(tmp_path):
                    "--repeats", "1", "--max-sim-time", "12", "--json", timeout=600, cwd=tmp_path)
     assert proc.returncode == 0, proc.stderr
     figures = json.loads(proc.stdout.strip().splitlines()[-1])
-    for runner, processes in (("zenoh", 7), ("inproc", 1)):  # launcher + 6 services, or one
+    services = len(graph("mission"))
+    for runner, processes in (("zenoh", 1 + services), ("inproc", 1)):  # launcher + services
         m = figures[runner]
         assert 0 < m["first_tick_s"] <= m["startup_s"] < m["wall_s"]
         assert m["rtf"] > 0 and m["sim_s"] == 12.0
