@@ -67,10 +67,23 @@ async def _watch(port: int, run: subprocess.Popen) -> dict:
         except (OSError, websockets.InvalidStatus):
             assert run.poll() is None and time.monotonic() < deadline, "no live server"
             await asyncio.sleep(0.1)
-    subs, decoded, advertised = {}, {}, {}
+    subs, decoded, advertised, asked = {}, {}, {}, {}
+
+    async def subscribe(ch: dict) -> None:
+        sid = len(subs) + 1
+        subs[sid] = {**ch, "decode": _decoder(ch)}
+        asked[ch["topic"]] = time.monotonic()
+        await ws.send(json.dumps({"op": "subscribe", "subscriptions": [
+            {"id": sid, "channelId": ch["id"]}]}))
+
     while time.monotonic() < deadline and run.poll() is None:
         if all(len(decoded.get(t, [])) >= n for t, n in WANTED.items()):
             break
+        # the SDK may turn down a subscription to a channel it has just advertised ("unknown
+        # channel"): ask again for what has sent nothing a second after asking
+        for topic, at in list(asked.items()):
+            if topic not in decoded and time.monotonic() - at > 1.0:
+                await subscribe(advertised[topic])
         try:
             frame = await asyncio.wait_for(ws.recv(), 1.0)
         except TimeoutError:
@@ -83,10 +96,7 @@ async def _watch(port: int, run: subprocess.Popen) -> dict:
                 for ch in msg["channels"]:
                     advertised[ch["topic"]] = ch
                     if ch["topic"] in WANTED and ch["id"] not in {c["id"] for c in subs.values()}:
-                        sid = len(subs) + 1
-                        subs[sid] = {**ch, "decode": _decoder(ch)}
-                        await ws.send(json.dumps({"op": "subscribe", "subscriptions": [
-                            {"id": sid, "channelId": ch["id"]}]}))
+                        await subscribe(ch)
         elif frame[0] == 0x01:  # message data: opcode, subscription id, timestamp, payload
             sid, stamp = struct.unpack_from("<IQ", frame, 1)
             ch = subs[sid]
