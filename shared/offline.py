@@ -1,4 +1,4 @@
-"""Offline re-running of one service on a recording (DESIGN.md, "Runs and recordings"): feed a
+"""Offline re-running of one service on a recording (docs/DESIGN.md, "Runs and recordings"): feed a
 recording's inputs of the service, tick by tick, exactly as the lockstep delivered them, to a
 fresh instance, and collect what it publishes.
 

@@ -212,7 +212,7 @@ def test_a_bad_swap_is_one_line(prior, tmp_path, args, needles):
 def test_a_swap_of_a_service_the_run_lacks(tmp_path):
     _one_line_error(vmnav("drive", POOL, "--runner", "inproc", "--record", str(tmp_path / "d"),
                           "--swap", f"planner={DOUBLE}"),
-                    "this run has no service 'planner'", "sim, control, recorder")
+                    "this run has no service 'planner'", "sim, mission, control, recorder")
     config = tmp_path / "bad.toml"
     config.write_text('[services]\nsonar = "x:y"\n')
     _one_line_error(vmnav("drive", POOL, "--runner", "inproc", "--record", str(tmp_path / "d"),

@@ -10,7 +10,8 @@ import numpy as np
 
 from vmnav.services.planner.core import Planner
 from vmnav.services.planner.strategies import Beliefs, Scored
-from vmnav.services.planner.utility import Terms, path_length
+from vmnav.services.planner.utility import Terms
+from vmnav.shared.geometry import polyline_length
 from vmnav.shared.wiring import RunContext
 from vmnav.shared.world import load_world
 
@@ -22,7 +23,7 @@ class NearestFirst:
     uses_revisits: bool = True  # offered the place-revisiting actions too, it never takes one
 
     def score(self, paths: Sequence[np.ndarray], beliefs: Beliefs) -> list[Scored]:
-        return [Scored(Terms(0.0, path_length(p), 0), -path_length(p)) for p in paths]
+        return [Scored(Terms(0.0, polyline_length(p), 0), -polyline_length(p)) for p in paths]
 
 
 def make(name: str, ctx: RunContext) -> Planner:

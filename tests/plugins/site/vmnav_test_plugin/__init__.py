@@ -7,7 +7,8 @@ from dataclasses import dataclass
 
 from vmnav.services.planner.core import Planner
 from vmnav.services.planner.strategies import Scored
-from vmnav.services.planner.utility import Terms, path_length
+from vmnav.services.planner.utility import Terms
+from vmnav.shared.geometry import polyline_length
 from vmnav.shared.world import load_world
 
 
@@ -18,7 +19,7 @@ class Nearest:
     uses_revisits: bool = True
 
     def score(self, paths, beliefs):  # type: ignore[no-untyped-def]
-        return [Scored(Terms(0.0, path_length(p), 0), -path_length(p)) for p in paths]
+        return [Scored(Terms(0.0, polyline_length(p), 0), -polyline_length(p)) for p in paths]
 
 
 def make_strategy(config):  # type: ignore[no-untyped-def]
