@@ -36,6 +36,20 @@ def toy_run(runner: str, path: Path, cfg: VmnavConfig | None = None,
     return launch(graph_name, graph(graph_name), cfg or toy_config(), runner, path, on_tick)
 
 
+POOL = str(Path(__file__).parent / "fixtures" / "pool.toml")
+
+
+@pytest.fixture(scope="session")
+def pool_prior(tmp_path_factory) -> Path:
+    """A 90 s exploration of the pool fixture world with SLAM in the loop: the prior the mission
+    tests start from (made once per test session)."""
+    path = tmp_path_factory.mktemp("prior") / "explore-pool-0.mcap"
+    cfg = load_config(run={"max_sim_time_s": 90.0}, mission={"world": POOL},
+                      control={"pose_source": "slam/pose"})
+    launch("explore", graph("explore"), cfg, "inproc", path)
+    return path
+
+
 @pytest.fixture
 def cli():
     return run_cli

@@ -31,12 +31,8 @@ def mission_config(prior: Path, goal: int, strategy: str = "vm", sim_s: float = 
 
 
 @pytest.fixture(scope="module")
-def prior(tmp_path_factory) -> Path:
-    path = tmp_path_factory.mktemp("prior") / "explore-pool-0.mcap"
-    cfg = load_config(run={"max_sim_time_s": 90.0}, mission={"world": POOL},
-                      control={"pose_source": "slam/pose"})
-    launch("explore", graph("explore"), cfg, "inproc", path)
-    return path
+def prior(pool_prior) -> Path:
+    return pool_prior
 
 
 @pytest.fixture(scope="module")

@@ -47,12 +47,8 @@ def _summary(proc: subprocess.CompletedProcess) -> dict:
 
 
 @pytest.fixture(scope="module")
-def prior(tmp_path_factory) -> Path:
-    path = tmp_path_factory.mktemp("prior") / "explore-pool-0.mcap"
-    cfg = load_config(run={"max_sim_time_s": 90.0}, mission={"world": POOL},
-                      control={"pose_source": "slam/pose"})
-    launch("explore", graph("explore"), cfg, "inproc", path)
-    return path
+def prior(pool_prior) -> Path:
+    return pool_prior
 
 
 def mission_args(prior: Path, record: Path, *more: str) -> list[str]:
