@@ -130,12 +130,13 @@ def world_text(env: str) -> str:
 
 
 def check_planners(planners: list[str]) -> None:
-    from vmnav.services.planner.strategies import STRATEGIES
+    from vmnav.services.planner.strategies import known_strategies
 
-    bad = [p for p in planners if p not in STRATEGIES]
+    known = known_strategies()  # built in, and installed plugins (vmnav.strategies)
+    bad = [p for p in planners if p not in known]
     if bad:
         raise ExperimentError(f"unknown planner {', '.join(bad)}; the planner knows "
-                              f"{', '.join(STRATEGIES)}")
+                              f"{', '.join(known)}")
 
 
 def make_settings(envs: list[str], mission_sim_s: float, explore_sim_s: float,

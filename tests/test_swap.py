@@ -224,3 +224,12 @@ def test_an_external_service_that_never_joins(tmp_path):
     assert "waiting for control to join (up to 3 s): run `vmnav service control" in proc.stderr
     assert proc.stderr.strip().splitlines()[-1].startswith(
         "error: control did not join within 3 s")
+
+
+def test_an_experiment_takes_an_installed_strategy_by_name(monkeypatch):
+    from vmnav.shared.experiment import ExperimentError, check_planners
+
+    with pytest.raises(ExperimentError, match="unknown planner nearest"):
+        check_planners(["vm", "nearest"])
+    monkeypatch.syspath_prepend(str(SITE))  # the plugin's package and its entry points
+    check_planners(["vm", "nearest"])
