@@ -24,6 +24,7 @@ from vmnav.shared.analysis import (
 )
 from vmnav.shared.config import VmnavConfig, load_config
 from vmnav.shared.lockstep import RunResult
+from vmnav.shared.recording import read_metadata
 from vmnav.shared.runs import launch
 from vmnav.shared.wiring import graph
 
@@ -112,4 +113,7 @@ def run_mission(env: str, goal: int, planner: str, seed: int, prior: Path, runne
                "sim_time_s": result.end_ns / 1e9, "wall_s": round(wall, 2), **report.to_json(),
                "prior": str(prior), "recording": str(record),
                "png": str(png) if png is not None else None}
+    swaps = read_metadata(record).get("vmnav.swaps")
+    if swaps:  # the services swapped for this run, with their packages, as the recording says
+        summary["swaps"] = swaps
     return MissionOutcome(result, wall, summary, report, trace)

@@ -73,6 +73,7 @@ def zenoh_swapped(prior, tmp_path_factory) -> Path:
     summary = _summary(vmnav(*mission_args(prior, path, "--runner", "zenoh",
                                            "--swap", f"planner={DOUBLE}")))
     assert summary["reached"]
+    assert summary["swaps"]["planner"] == DOUBLE  # the summary says what ran, too
     return path
 
 
