@@ -20,7 +20,14 @@ from vmnav.services.planner.failures import (
     StartOccupied,
     TooManyReplans,
 )
-from vmnav.services.planner.roadmap import ClearanceMap, Roadmap, build_prm, polyline_samples
+from vmnav.services.planner.roadmap import (
+    ClearanceMap,
+    Roadmap,
+    build_prm,
+    edge_samples,
+    polyline_samples,
+    samples,
+)
 from vmnav.services.planner.strategies import Beliefs, choose, make_strategy
 from vmnav.services.planner.utility import CostMap, samples_of, utility
 from vmnav.shared import topics
@@ -114,6 +121,18 @@ def test_prm_is_seeded_and_its_edges_are_free(prm):
     assert c.free(xy).all()
     for a, b in edges[::7]:
         assert c.segment_free(xy[a], xy[b], 0.5)
+
+
+def test_edge_samples_are_the_same_floats_as_one_segment_at_a_time(prm):
+    _, xy, edges = prm
+    rng = np.random.default_rng(3)
+    a = np.vstack([xy[edges[:, 0]], rng.uniform(-50, 150, (500, 2)), [[3.0, 4.0]]])
+    b = np.vstack([xy[edges[:, 1]], a[len(edges):-1] + rng.normal(0, 8, (500, 2)), [[3.0, 4.0]]])
+    points, of = edge_samples(a, b, 0.5)
+    parts = [samples(p, q, 0.5) for p, q in zip(a, b, strict=True)]
+    assert points.tobytes() == np.vstack(parts).tobytes()  # bit for bit: the roadmap's digests
+    assert np.array_equal(of, np.repeat(np.arange(len(parts)), [len(p) for p in parts]))
+    assert edge_samples(np.zeros((0, 2)), np.zeros((0, 2)), 0.5)[0].shape == (0, 2)
 
 
 def test_shortest_path_goes_around_the_wall_and_replans_when_blocked(prm):

@@ -113,6 +113,22 @@ def samples(a: np.ndarray, b: np.ndarray, step_m: float) -> np.ndarray:
     return a + f * (b - a)
 
 
+def edge_samples(starts: np.ndarray, ends: np.ndarray,
+                 step_m: float) -> tuple[np.ndarray, np.ndarray]:
+    """`samples` of many segments at once: (points (P, 2), the segment of each point (P,)),
+    the same floats as `samples` gives one segment at a time (the same operations in the same
+    order: np.linspace's k * (1 / n), its last point exactly 1), in a few array passes."""
+    a, b = np.asarray(starts, dtype=float).reshape(-1, 2), np.asarray(ends, dtype=float)
+    d = b.reshape(-1, 2) - a
+    n = np.maximum(1, np.ceil(np.hypot(d[:, 0], d[:, 1]) / step_m)).astype(np.int64)
+    of = np.repeat(np.arange(len(a)), n + 1)
+    first = np.cumsum(n + 1) - (n + 1)
+    k = (np.arange(len(of)) - first[of]).astype(float)
+    f = k * (1.0 / n)[of]
+    f[first + n] = 1.0
+    return a[of] + f[:, None] * d[of], of
+
+
 def polyline_samples(path: np.ndarray, step_m: float) -> np.ndarray:
     """Points along the polyline every `step_m` of arc length, plus its vertices."""
     path = np.asarray(path, dtype=float).reshape(-1, 2)
@@ -180,10 +196,8 @@ class Roadmap:
         self.lengths = np.hypot(*(self.xy[self.edges[:, 1]] - self.xy[self.edges[:, 0]]).T)
         self.tree = cKDTree(self.xy)
         # every edge's check points, once: validity on a new map is one lookup per point
-        parts = [samples(self.xy[a], self.xy[b], edge_step_m) for a, b in self.edges]
-        self._edge_of = np.repeat(np.arange(len(parts)), [len(p) for p in parts]) \
-            if parts else np.zeros(0, np.int64)
-        self._points = np.vstack(parts) if parts else np.zeros((0, 2))
+        self._points, self._edge_of = edge_samples(self.xy[self.edges[:, 0]],
+                                                   self.xy[self.edges[:, 1]], edge_step_m)
         self.valid = np.ones(len(self.edges), dtype=bool)
         self.node_valid = np.ones(len(self.xy), dtype=bool)
         self.map: ClearanceMap | None = None
