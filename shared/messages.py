@@ -34,7 +34,6 @@ from foxglove_schemas_protobuf.PoseInFrame_pb2 import PoseInFrame
 from foxglove_schemas_protobuf.PosesInFrame_pb2 import PosesInFrame
 from foxglove_schemas_protobuf.RawImage_pb2 import RawImage
 from foxglove_schemas_protobuf.SceneUpdate_pb2 import SceneUpdate
-from mcap_protobuf.schema import build_file_descriptor_set
 from pydantic import BaseModel, BeforeValidator, ConfigDict, PlainSerializer, WithJsonSchema
 
 from vmnav.shared.errors import VmnavError
@@ -168,6 +167,9 @@ class ProtoMessage(_Recorded):
 
 @cache
 def _proto_schema(proto_cls: Any) -> Schema:
+    # only a process that writes a recording needs it: a fifth of a second less to start the others
+    from mcap_protobuf.schema import build_file_descriptor_set
+
     fds = build_file_descriptor_set(proto_cls).SerializeToString(deterministic=True)
     return Schema(proto_cls.DESCRIPTOR.full_name, PROTOBUF, fds, PROTOBUF)
 

@@ -12,8 +12,6 @@ from collections.abc import Callable
 from dataclasses import dataclass
 
 import numpy as np
-from sklearn.cluster import KMeans
-from threadpoolctl import threadpool_limits
 
 from vmnav.shared.geometry import arc_lengths, polyline_length, segment_lengths
 
@@ -77,6 +75,11 @@ def cluster_centres(occupied_xy: np.ndarray, k: int, seed: int) -> np.ndarray:
     k = min(k, len(occupied_xy))
     if k == 0:
         return np.zeros((0, 2))
+    # imported here: scikit-learn takes a second to import, and only the strategies that
+    # revisit places cluster (a planner process that never does starts without it)
+    from sklearn.cluster import KMeans
+    from threadpoolctl import threadpool_limits
+
     with threadpool_limits(1):
         km = KMeans(n_clusters=k, n_init=1, random_state=seed).fit(occupied_xy)
     return km.cluster_centers_

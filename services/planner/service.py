@@ -4,19 +4,26 @@ for `em`, its parameters from the SLAM's keyframe rule and noise, the sonar and 
 from __future__ import annotations
 
 import math
+from typing import TYPE_CHECKING
 
 import numpy as np
 
-from vmnav.services.mapper.service import params_of
 from vmnav.services.planner.core import Planner
-from vmnav.services.planner.em import EmParams
 from vmnav.services.planner.strategies import STRATEGIES, make_strategy, plugin_strategy
 from vmnav.shared.config import VmnavConfig
 from vmnav.shared.wiring import RunContext
 from vmnav.shared.world import load_world
 
+if TYPE_CHECKING:
+    from vmnav.services.planner.em import EmParams
+
 
 def em_params(config: VmnavConfig) -> EmParams:
+    # imported here: only `em` needs them (GTSAM, the mapper's numba kernels), and a planner
+    # process of another strategy starts a second sooner without them
+    from vmnav.services.mapper.service import params_of
+    from vmnav.services.planner.em import EmParams
+
     slam, sonar, em, pc = config.slam, config.sim.sonar, config.em, config.planner
     icp = np.diag(np.square(slam.icp_sigmas))
     return EmParams(
