@@ -10,6 +10,7 @@ from __future__ import annotations
 import math
 from collections.abc import Callable
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 
@@ -69,17 +70,23 @@ def distance_to_polyline(points: np.ndarray, path: np.ndarray) -> np.ndarray:
     return np.hypot(*(points[:, None, :] - closest).transpose(2, 0, 1)).min(axis=1)
 
 
+def import_clustering() -> tuple[Any, Any]:
+    """(KMeans, threadpool_limits), imported on first use: scikit-learn takes about a second to
+    import, and only the strategies that revisit places cluster (a planner process that never
+    does starts without it; one that will imports it while it is built)."""
+    from sklearn.cluster import KMeans
+    from threadpoolctl import threadpool_limits
+
+    return KMeans, threadpool_limits
+
+
 def cluster_centres(occupied_xy: np.ndarray, k: int, seed: int) -> np.ndarray:
     """k-means centres of the occupied cells (one thread: faster here, and reproducible)."""
     occupied_xy = np.asarray(occupied_xy, dtype=float).reshape(-1, 2)
     k = min(k, len(occupied_xy))
     if k == 0:
         return np.zeros((0, 2))
-    # imported here: scikit-learn takes a second to import, and only the strategies that
-    # revisit places cluster (a planner process that never does starts without it)
-    from sklearn.cluster import KMeans
-    from threadpoolctl import threadpool_limits
-
+    KMeans, threadpool_limits = import_clustering()  # noqa: N806 - a class
     with threadpool_limits(1):
         km = KMeans(n_clusters=k, n_init=1, random_state=seed).fit(occupied_xy)
     return km.cluster_centers_

@@ -8,6 +8,7 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
+from vmnav.services.planner.actions import import_clustering
 from vmnav.services.planner.core import Planner
 from vmnav.services.planner.strategies import STRATEGIES, make_strategy, plugin_strategy
 from vmnav.shared.config import VmnavConfig
@@ -52,5 +53,10 @@ def make(name: str, ctx: RunContext) -> Planner:
         strategy = make_strategy(cfg.strategy, cfg.alpha_per_m, cfg.utility_step_m, em)
     else:
         strategy = plugin_strategy(cfg.strategy, ctx.config)
+    if cfg.n_pr > 0 and strategy.uses_revisits:
+        # it will cluster at its first plan: import scikit-learn now, while the run is still
+        # starting (over Zenoh, in parallel with the other processes' own imports), not in the
+        # middle of the first tick
+        import_clustering()
     world = load_world(ctx.config.mission.world)
     return Planner(name, cfg, strategy, world.bounds_m, ctx.seed)
