@@ -104,6 +104,16 @@ def test_clearance_keeps_off_obstacles():
     assert c.free_point(40.0, 20.0) and not c.free_point(43.0, 20.0)
 
 
+def test_the_one_point_check_agrees_with_the_array_check_everywhere():
+    # OMPL's validity checker (plain floats) and the roadmap's edge checks (numpy) must agree, or
+    # a roadmap edge would be grown through a cell that its check then calls blocked
+    c = ClearanceMap(grid_with([WALL]), 85, 3.0, (-10, -5, 110, 60)).widened(4.5)
+    rng = np.random.default_rng(5)
+    xy = np.vstack([rng.uniform(-15, 115, (20000, 2)),  # also outside the bounds and the grid
+                    np.column_stack([np.arange(0, 100, 0.25), np.full(400, 20.0)])])  # cell edges
+    assert [c.state_free(p) for p in xy.tolist()] == c.free(xy).tolist()
+
+
 @pytest.fixture(scope="module")
 def prm():
     c = ClearanceMap(grid_with([WALL]), 85, 3.0, (0, 0, 100, 60))

@@ -12,8 +12,10 @@ back if a loop closure moves the obstacle off it).
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 from dataclasses import dataclass
 from functools import cached_property
+from typing import Any
 
 import numpy as np
 from scipy import ndimage, sparse
@@ -78,20 +80,30 @@ class ClearanceMap:
         return in_bounds & ~hit
 
     @cached_property
-    def _blocked_list(self) -> list[list[bool]]:
-        # nested lists index fastest one element at a time; only the roadmap's growth needs them
-        return self.blocked.tolist()
+    def state_free(self) -> Callable[[Any], bool]:
+        """`free` for one point p (p[0], p[1]: an OMPL state), fast enough to be OMPL's state
+        validity checker (a mission's roadmap asks it some 750,000 times): plain Python floats
+        and nested lists, none of numpy's scalars, which cost several times more per use."""
+        x0, y0, x1, y1 = (float(v) for v in self.bounds)
+        ox, oy, res = float(self.origin[0]), float(self.origin[1]), self.res
+        rows, cols = self.shape
+        blocked = self.blocked.tolist()
+        floor = math.floor
+
+        def free(p: Any) -> bool:
+            x, y = p[0], p[1]
+            if not (x0 <= x <= x1 and y0 <= y <= y1):
+                return False
+            i, j = floor((y - oy) / res), floor((x - ox) / res)
+            if 0 <= i < rows and 0 <= j < cols:
+                return not blocked[i][j]
+            return True
+
+        return free
 
     def free_point(self, x: float, y: float) -> bool:
-        """`free` for one point, fast enough to be OMPL's state validity checker."""
-        x0, y0, x1, y1 = self.bounds
-        if not (x0 <= x <= x1 and y0 <= y <= y1):
-            return False
-        j = math.floor((x - self.origin[0]) / self.res)
-        i = math.floor((y - self.origin[1]) / self.res)
-        if 0 <= i < self.shape[0] and 0 <= j < self.shape[1]:
-            return not self._blocked_list[i][j]
-        return True
+        """`free` for one point."""
+        return self.state_free((x, y))
 
     def segment_free(self, a: np.ndarray, b: np.ndarray, step_m: float,
                      clearance: bool = True) -> bool:
@@ -157,7 +169,7 @@ def build_prm(clearance: ClearanceMap, milestones: int, neighbors: int, seed: in
     bounds.setHigh(1, y1)
     space.setBounds(bounds)
     si = ob.SpaceInformation(space)
-    si.setStateValidityChecker(lambda s: clearance.free_point(s[0], s[1]))
+    si.setStateValidityChecker(clearance.state_free)
     si.setStateValidityCheckingResolution(edge_step_m / math.hypot(x1 - x0, y1 - y0))
     si.setup()
     prm = og.PRM(si, star)
