@@ -206,3 +206,20 @@ def test_the_mapper_builds_once_unless_told_to_rebuild(rebuild, maps):
     vms = [e for e in published if e.topic == "map/virtual"]
     assert len(vms) == maps
     assert [e.topic for e in published if e.topic != "map/virtual"] == ["mapper/timing"] * maps
+
+
+def test_a_priors_map_built_ahead_is_the_one_built_at_the_first_step():
+    # the mapper builds the prior's map when it is made (start-up), and sends it at its first
+    # step as that step would have built it; a graph that comes before is built from instead
+    from vmnav.services.mapper.core import Mapper
+
+    prior = (_graph([(20.0, 30.0, 0.0), (40.0, 28.0, 0.5)], [COV] * 2),
+             _occupancy(walls=[(60.0, 0.0, 62.0, 60.0)]))
+    sent = Mapper("mapper", P, False, prior).step(7, [])
+    vm = [e for e in sent if e.topic == "map/virtual"]
+    expected = build(*prior, P, 7)
+    assert len(vm) == 1 and vm[0].stamp_ns == 7 and vm[0].payload == expected.encode()
+    newer = _graph_envelope([(20.0, 30.0, 0.0), (70.0, 30.0, 0.0)], 5)
+    sent = Mapper("mapper", P, False, prior).step(7, [newer])
+    vm = [e for e in sent if e.topic == "map/virtual"]
+    assert vm[0].payload == build(newer.decode(), prior[1], P, 7).encode() != expected.encode()
