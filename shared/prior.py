@@ -110,7 +110,14 @@ def _write_compact(path: Path, stamp: np.ndarray, payloads: Payloads) -> None:
               "scans": np.frombuffer(b"".join(scans), np.uint8),
               "scan_ends": np.cumsum([len(s) for s in scans], dtype=np.int64),
               "occupancy": np.frombuffer(occupancy, np.uint8), "world": np.array(world)}
-    try:  # written whole, then renamed: processes that read it at once see all or nothing
+    save_beside(path, arrays)  # a read-only directory: the next process reads the recording again
+
+
+def save_beside(path: Path, arrays: dict[str, np.ndarray]) -> None:
+    """Write an .npz copy of something derived from a recording next to it, or nothing when the
+    directory cannot be written. Written whole, then renamed: processes that read it at once see
+    all or nothing."""
+    try:
         fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=path.name, suffix=".tmp")
         try:
             with os.fdopen(fd, "wb") as f:
@@ -121,7 +128,7 @@ def _write_compact(path: Path, stamp: np.ndarray, payloads: Payloads) -> None:
             os.unlink(tmp)
             raise
     except OSError:
-        pass  # a read-only directory: the next process reads the recording again
+        pass
 
 
 def _decode(path: Path, graph_b: bytes, scans_b: list[bytes], occupancy_b: bytes,

@@ -3,6 +3,7 @@ invariance under a rigid motion of the whole graph, and the round trip through M
 
 from __future__ import annotations
 
+import dataclasses
 import math
 import subprocess
 
@@ -223,3 +224,27 @@ def test_a_priors_map_built_ahead_is_the_one_built_at_the_first_step():
     sent = Mapper("mapper", P, False, prior).step(7, [newer])
     vm = [e for e in sent if e.topic == "map/virtual"]
     assert vm[0].payload == build(newer.decode(), prior[1], P, 7).encode() != expected.encode()
+
+
+def test_the_priors_map_is_kept_beside_it_and_read_back_only_for_the_same_inputs(tmp_path):
+    from vmnav.services.mapper import prior_map as pm
+
+    recording = tmp_path / "explore-x-0.mcap"
+    graph = _graph([(20.0, 30.0, 0.0), (40.0, 28.0, 0.5)], [COV] * 2)
+    occ = _occupancy(walls=[(60.0, 0.0, 62.0, 60.0)])
+    built = build(graph, occ, P, 0).encode()
+    assert pm.prior_map(recording, graph, occ, P).encode() == built  # built, and kept
+    kept = pm.cache_path(recording)
+    assert kept.is_file()
+    stamp = kept.stat().st_mtime_ns
+    assert pm.prior_map(recording, graph, occ, P).encode() == built  # read back: the same bytes
+    assert kept.stat().st_mtime_ns == stamp
+    # other parameters, or another prior: built again (and kept in place of the old)
+    other = dataclasses.replace(P, prior_sigma_m=4.0)
+    assert (pm.prior_map(recording, graph, occ, other).encode()
+            == build(graph, occ, other, 0).encode() != built)
+    assert pm.inputs_digest(graph, occ, other) != pm.inputs_digest(graph, occ, P)
+    moved = _graph([(20.0, 30.0, 0.0), (41.0, 28.0, 0.5)], [COV] * 2)
+    assert pm.prior_map(recording, moved, occ, P).encode() == build(moved, occ, P, 0).encode()
+    kept.write_bytes(b"not an npz")  # a damaged copy is built again
+    assert pm.prior_map(recording, graph, occ, P).encode() == built

@@ -15,7 +15,7 @@ from __future__ import annotations
 
 import dataclasses
 import time
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 
 from vmnav.services.mapper.builder import VirtualMapParams, build
 from vmnav.shared import topics
@@ -27,7 +27,10 @@ class Mapper:
     inputs = (topics.SLAM_GRAPH, topics.SLAM_OCCUPANCY)
 
     def __init__(self, name: str, params: VirtualMapParams, rebuild_on_graph: bool,
-                 prior: tuple[PoseGraph, OccupancyGrid] | None = None) -> None:
+                 prior: tuple[PoseGraph, OccupancyGrid] | None = None,
+                 prior_map: Callable[[], VirtualMap] | None = None) -> None:
+        """`prior_map`: how to get the prior's map, stamped 0 (default: build it; a mission
+        reads it from beside the prior when it was built before, services/mapper/prior_map.py)."""
         self.name, self.params, self.rebuild = name, params, rebuild_on_graph
         self.outputs = (topics.VIRTUAL_MAP, topics.timing(name))
         self.graph: PoseGraph | None = prior[0] if prior else None
@@ -37,7 +40,7 @@ class Mapper:
         self._ahead: tuple[PoseGraph, OccupancyGrid, VirtualMap, float] | None = None
         if self.graph is not None and self.occupancy is not None:
             wall0 = time.perf_counter()
-            vmap = build(self.graph, self.occupancy, params, 0)
+            vmap = prior_map() if prior_map else build(self.graph, self.occupancy, params, 0)
             self._ahead = (self.graph, self.occupancy, vmap, time.perf_counter() - wall0)
 
     def step(self, t_ns: int, inbox: Sequence[Envelope]) -> list[Envelope]:

@@ -7,6 +7,7 @@ import math
 
 from vmnav.services.mapper.builder import VirtualMapParams
 from vmnav.services.mapper.core import Mapper
+from vmnav.services.mapper.prior_map import prior_map
 from vmnav.shared.config import VmnavConfig
 from vmnav.shared.prior import load_prior
 from vmnav.shared.wiring import RunContext
@@ -25,8 +26,10 @@ def params_of(config: VmnavConfig) -> VirtualMapParams:
 
 
 def make(name: str, ctx: RunContext) -> Mapper:
-    prior = None
-    if ctx.config.mission.prior is not None:
-        loaded = load_prior(ctx.config.mission.prior)
-        prior = (loaded.graph, loaded.occupancy)
-    return Mapper(name, params_of(ctx.config), ctx.config.mapper.rebuild_on_graph, prior)
+    params, path = params_of(ctx.config), ctx.config.mission.prior
+    if path is None:
+        return Mapper(name, params, ctx.config.mapper.rebuild_on_graph)
+    loaded = load_prior(path)
+    return Mapper(name, params, ctx.config.mapper.rebuild_on_graph,
+                  (loaded.graph, loaded.occupancy),
+                  lambda: prior_map(path, loaded.graph, loaded.occupancy, params))
