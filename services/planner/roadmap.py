@@ -12,8 +12,10 @@ back if a loop closure moves the obstacle off it).
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 from dataclasses import dataclass
 from functools import cached_property
+from typing import Any
 
 import numpy as np
 from scipy import ndimage, sparse
@@ -78,20 +80,30 @@ class ClearanceMap:
         return in_bounds & ~hit
 
     @cached_property
-    def _blocked_list(self) -> list[list[bool]]:
-        # nested lists index fastest one element at a time; only the roadmap's growth needs them
-        return self.blocked.tolist()
+    def state_free(self) -> Callable[[Any], bool]:
+        """`free` for one point p (p[0], p[1]: an OMPL state), fast enough to be OMPL's state
+        validity checker (a mission's roadmap asks it some 750,000 times): plain Python floats
+        and nested lists, none of numpy's scalars, which cost several times more per use."""
+        x0, y0, x1, y1 = (float(v) for v in self.bounds)
+        ox, oy, res = float(self.origin[0]), float(self.origin[1]), self.res
+        rows, cols = self.shape
+        blocked = self.blocked.tolist()
+        floor = math.floor
+
+        def free(p: Any) -> bool:
+            x, y = p[0], p[1]
+            if not (x0 <= x <= x1 and y0 <= y <= y1):
+                return False
+            i, j = floor((y - oy) / res), floor((x - ox) / res)
+            if 0 <= i < rows and 0 <= j < cols:
+                return not blocked[i][j]
+            return True
+
+        return free
 
     def free_point(self, x: float, y: float) -> bool:
-        """`free` for one point, fast enough to be OMPL's state validity checker."""
-        x0, y0, x1, y1 = self.bounds
-        if not (x0 <= x <= x1 and y0 <= y <= y1):
-            return False
-        j = math.floor((x - self.origin[0]) / self.res)
-        i = math.floor((y - self.origin[1]) / self.res)
-        if 0 <= i < self.shape[0] and 0 <= j < self.shape[1]:
-            return not self._blocked_list[i][j]
-        return True
+        """`free` for one point."""
+        return self.state_free((x, y))
 
     def segment_free(self, a: np.ndarray, b: np.ndarray, step_m: float,
                      clearance: bool = True) -> bool:
@@ -111,6 +123,22 @@ def samples(a: np.ndarray, b: np.ndarray, step_m: float) -> np.ndarray:
     n = max(1, math.ceil(float(np.hypot(*(b - a))) / step_m))
     f = np.linspace(0.0, 1.0, n + 1)[:, None]
     return a + f * (b - a)
+
+
+def edge_samples(starts: np.ndarray, ends: np.ndarray,
+                 step_m: float) -> tuple[np.ndarray, np.ndarray]:
+    """`samples` of many segments at once: (points (P, 2), the segment of each point (P,)),
+    the same floats as `samples` gives one segment at a time (the same operations in the same
+    order: np.linspace's k * (1 / n), its last point exactly 1), in a few array passes."""
+    a, b = np.asarray(starts, dtype=float).reshape(-1, 2), np.asarray(ends, dtype=float)
+    d = b.reshape(-1, 2) - a
+    n = np.maximum(1, np.ceil(np.hypot(d[:, 0], d[:, 1]) / step_m)).astype(np.int64)
+    of = np.repeat(np.arange(len(a)), n + 1)
+    first = np.cumsum(n + 1) - (n + 1)
+    k = (np.arange(len(of)) - first[of]).astype(float)
+    f = k * (1.0 / n)[of]
+    f[first + n] = 1.0
+    return a[of] + f[:, None] * d[of], of
 
 
 def polyline_samples(path: np.ndarray, step_m: float) -> np.ndarray:
@@ -141,7 +169,7 @@ def build_prm(clearance: ClearanceMap, milestones: int, neighbors: int, seed: in
     bounds.setHigh(1, y1)
     space.setBounds(bounds)
     si = ob.SpaceInformation(space)
-    si.setStateValidityChecker(lambda s: clearance.free_point(s[0], s[1]))
+    si.setStateValidityChecker(clearance.state_free)
     si.setStateValidityCheckingResolution(edge_step_m / math.hypot(x1 - x0, y1 - y0))
     si.setup()
     prm = og.PRM(si, star)
@@ -180,10 +208,8 @@ class Roadmap:
         self.lengths = np.hypot(*(self.xy[self.edges[:, 1]] - self.xy[self.edges[:, 0]]).T)
         self.tree = cKDTree(self.xy)
         # every edge's check points, once: validity on a new map is one lookup per point
-        parts = [samples(self.xy[a], self.xy[b], edge_step_m) for a, b in self.edges]
-        self._edge_of = np.repeat(np.arange(len(parts)), [len(p) for p in parts]) \
-            if parts else np.zeros(0, np.int64)
-        self._points = np.vstack(parts) if parts else np.zeros((0, 2))
+        self._points, self._edge_of = edge_samples(self.xy[self.edges[:, 0]],
+                                                   self.xy[self.edges[:, 1]], edge_step_m)
         self.valid = np.ones(len(self.edges), dtype=bool)
         self.node_valid = np.ones(len(self.xy), dtype=bool)
         self.map: ClearanceMap | None = None

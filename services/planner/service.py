@@ -4,19 +4,27 @@ for `em`, its parameters from the SLAM's keyframe rule and noise, the sonar and 
 from __future__ import annotations
 
 import math
+from typing import TYPE_CHECKING
 
 import numpy as np
 
-from vmnav.services.mapper.service import params_of
+from vmnav.services.planner.actions import import_clustering
 from vmnav.services.planner.core import Planner
-from vmnav.services.planner.em import EmParams
 from vmnav.services.planner.strategies import STRATEGIES, make_strategy, plugin_strategy
 from vmnav.shared.config import VmnavConfig
 from vmnav.shared.wiring import RunContext
 from vmnav.shared.world import load_world
 
+if TYPE_CHECKING:
+    from vmnav.services.planner.em import EmParams
+
 
 def em_params(config: VmnavConfig) -> EmParams:
+    # imported here: only `em` needs them (GTSAM, the mapper's numba kernels), and a planner
+    # process of another strategy starts a second sooner without them
+    from vmnav.services.mapper.service import params_of
+    from vmnav.services.planner.em import EmParams
+
     slam, sonar, em, pc = config.slam, config.sim.sonar, config.em, config.planner
     icp = np.diag(np.square(slam.icp_sigmas))
     return EmParams(
@@ -45,5 +53,10 @@ def make(name: str, ctx: RunContext) -> Planner:
         strategy = make_strategy(cfg.strategy, cfg.alpha_per_m, cfg.utility_step_m, em)
     else:
         strategy = plugin_strategy(cfg.strategy, ctx.config)
+    if cfg.n_pr > 0 and strategy.uses_revisits:
+        # it will cluster at its first plan: import scikit-learn now, while the run is still
+        # starting (over Zenoh, in parallel with the other processes' own imports), not in the
+        # middle of the first tick
+        import_clustering()
     world = load_world(ctx.config.mission.world)
     return Planner(name, cfg, strategy, world.bounds_m, ctx.seed)
