@@ -35,9 +35,11 @@ def test_em_mission_reaches_its_goal_identically_under_both_runners(em_missions)
     path = em_missions["inproc"][1]
     replans = [e.decode() for e in iter_envelopes(path) if e.topic == topics.CANDIDATES]
     assert replans and all(c.strategy == "em" for c in replans)
+    # near the goal, with the clearance grown by the uncertainty, a replan may offer no revisit
+    assert sum(len(c.candidates) > 1 for c in replans) >= len(replans) // 2  # a real choice
     for c in replans:
         u = [k.utility for k in c.candidates]
-        assert c.chosen == int(np.argmax(u)) and len(c.candidates) > 1
+        assert c.chosen == int(np.argmax(u))
         for k in c.candidates:
             assert k.utility == pytest.approx(-k.uncertainty - 3.0 * k.length_m)
     # EM subscribed to the graph, and timed its evaluations (wall and CPU)
