@@ -393,15 +393,3 @@ def test_a_narrow_passage_is_still_taken_at_a_lower_clearance():
     assert path.kind == "sd" and p.clearance.clearance_m == 5.5
     pts = polyline_samples(np.array(whole), 0.5)
     assert ClearanceMap(walls, 85, 5.0, (0, 0, 100, 60)).free(pts[1:]).all()
-
-
-def test_a_goal_a_wall_has_come_near_is_still_reached():
-    # the goal was 4 m from the wall's face at the start; a later map puts the wall 2 m from it
-    near = grid_with([(45.0, 0.0, 55.0, 45.0), (60.0, 22.0, 80.0, 30.0)])
-    p = small_planner("sd")
-    p.step(0, planner_inbox((70.0, 20.0), (20.0, 50.0), grid_with([WALL])))
-    out = p.step(1, [Envelope.wrap(topics.SLAM_OCCUPANCY, 1, near)])
-    assert not [e for e in out if e.topic == topics.PATH and e.decode().kind == "none"]
-    route = p.roadmap.shortest(np.array([20.0, 50.0]), np.array([70.0, 20.0]), False, True)
-    assert route is not None  # the last metres to the goal need only miss the wall
-    assert p.roadmap.shortest(np.array([20.0, 50.0]), np.array([70.0, 20.0]), False) is None

@@ -221,18 +221,15 @@ class Planner:
 
     def _path_blocked(self) -> bool:
         """Is the followed path, from the vehicle on, blocked by the current map?"""
-        if (self.current is None or self.clearance is None or self.pose is None
-                or self.goal is None):
+        if self.current is None or self.clearance is None or self.pose is None:
             return False
         pts = polyline_samples(self.current.path, self.cfg.edge_step_m)
         here = np.array([self.pose.x_m, self.pose.y_m])
         d = np.hypot(*(pts - here).T)
         ahead = pts[int(np.argmin(d)):]
-        # the vehicle's own surroundings may be within the clearance of a wall it just saw (not
-        # checked), and the goal's too (there the path need only miss obstacles)
+        # the vehicle's own surroundings may be within the clearance of a wall it just saw
         ahead = ahead[np.hypot(*(ahead - here).T) > self.clearance.clearance_m + 1.0]
-        goal = np.array([self.goal.x_m, self.goal.y_m])
-        return bool(len(ahead)) and not self.clearance.free_beyond(ahead, [goal])
+        return bool(len(ahead)) and not bool(self.clearance.free(ahead).all())
 
     # -- replanning
 
@@ -294,7 +291,7 @@ class Planner:
             self.clearance = self.base.widened(level)
             self.roadmap.update(self.clearance)
             with watch.time("astar"):
-                sd = self.roadmap.shortest(here, goal, p_clearance=False, q_lenient=True)
+                sd = self.roadmap.shortest(here, goal, p_clearance=False)
             if sd is not None:
                 break
         if sd is None:
@@ -311,8 +308,7 @@ class Planner:
             w = np.array(a.xy)
             with watch.time("astar"):
                 first = self.roadmap.shortest(here, w, p_clearance=False)
-                rest = (self.roadmap.shortest(w, goal, q_lenient=True) if first is not None
-                        else None)
+                rest = self.roadmap.shortest(w, goal) if first is not None else None
             if first is None or rest is None:
                 continue
             options.append(Option(a, np.vstack([first.points, rest.points[1:]]), first.points,

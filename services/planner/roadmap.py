@@ -106,30 +106,14 @@ class ClearanceMap:
         return self.state_free((x, y))
 
     def segment_free(self, a: np.ndarray, b: np.ndarray, step_m: float,
-                     clearance: bool = True, lenient_b: bool = False) -> bool:
+                     clearance: bool = True) -> bool:
         """Is the segment a-b free? With clearance=False, a is the vehicle: it may lie within
         the clearance of a wall it has just seen, so the segment need only miss obstacles near
-        a (within the clearance plus a metre) and keeps the clearance beyond. With lenient_b,
-        the same holds near b (the goal: a wall seen since the start may lie within the
-        clearance of it)."""
+        a (within the clearance plus a metre) and keeps the clearance beyond."""
         pts = samples(a, b, step_m)
-        if clearance and not lenient_b:
+        if clearance:
             return bool(self.free(pts).all())
-        reach = self.clearance_m + 1.0
-        near = np.zeros(len(pts), dtype=bool)
-        if not clearance:
-            near |= np.hypot(*(pts - pts[0]).T) <= reach
-        if lenient_b:
-            near |= np.hypot(*(pts - pts[-1]).T) <= reach
-        return bool(self.free(pts[near], False).all() and self.free(pts[~near]).all())
-
-    def free_beyond(self, pts: np.ndarray, ends: list[np.ndarray]) -> bool:
-        """Points clear by the clearance, but those within the clearance plus a metre of any of
-        `ends` (the vehicle, the goal) need only miss obstacles."""
-        pts = np.asarray(pts, dtype=float).reshape(-1, 2)
-        near = np.zeros(len(pts), dtype=bool)
-        for e in ends:
-            near |= np.hypot(*(pts - e).T) <= self.clearance_m + 1.0
+        near = np.hypot(*(pts - pts[0]).T) <= self.clearance_m + 1.0
         return bool(self.free(pts[near], False).all() and self.free(pts[~near]).all())
 
 
@@ -282,18 +266,15 @@ class Roadmap:
                 out[i] = float(d)
         return out
 
-    def shortest(self, p: np.ndarray, q: np.ndarray, p_clearance: bool = True,
-                 q_lenient: bool = False) -> Route | None:
-        """The shortest path from p to q through the roadmap (or straight, when that is free).
-        p_clearance=False: p is the vehicle (`ClearanceMap.segment_free`); q_lenient: q is the
-        goal, whose surroundings need only be clear of obstacles as well."""
+    def shortest(self, p: np.ndarray, q: np.ndarray, p_clearance: bool = True) -> Route | None:
+        """The shortest path from p to q through the roadmap (or straight, when that is free)."""
         assert self.map is not None, "update() the roadmap with a map first"
         p, q = np.asarray(p, dtype=float), np.asarray(q, dtype=float)
         direct = float(np.hypot(*(q - p)))
-        if self.map.segment_free(p, q, self.step, p_clearance, lenient_b=q_lenient):
+        if self.map.segment_free(p, q, self.step, p_clearance):
             return Route(np.array([p, q]), direct)
         src = self.links(p, p_clearance)
-        dst = self.links(q, not q_lenient)
+        dst = self.links(q)
         if not src or not dst:
             return None
         found = self.graph.search(src, dst, (float(q[0]), float(q[1])))
