@@ -87,10 +87,7 @@ def bench_mapper(
     synthetic 1000-keyframe prior over 300 x 200 m."""
     from vmnav.cli.bench import bench_mapper as run_bench
 
-    for w in worlds or []:
-        check_world(w)
-    worlds = worlds if worlds is not None else ["marina", "fish-farm", "bridge-tunnel"]
-    claim_priors(worlds)
+    worlds = _bench_worlds(worlds)
     results = run_bench(worlds, repeats, console)
     if json_out:
         print_json(results)
@@ -109,10 +106,7 @@ def bench_planner(
     A* time, VM and SD, on each world's prior (explored first when missing)."""
     from vmnav.cli.bench import bench_planner as run_bench
 
-    for w in worlds or []:
-        check_world(w)
-    worlds = worlds or ["marina", "fish-farm", "bridge-tunnel"]
-    claim_priors(worlds)
+    worlds = _bench_worlds(worlds)
     results = run_bench(worlds, positions, console)
     if json_out:
         print_json(results)
@@ -134,3 +128,12 @@ def bench_slam(
     results = run_bench(world, laps, console)
     if json_out:
         print_json(results)
+
+
+def _bench_worlds(worlds: list[str] | None) -> list[str]:
+    """The worlds a bench runs on (checked; the built-in three by default), their priors claimed."""
+    for w in worlds or []:
+        check_world(w)
+    worlds = worlds or ["marina", "fish-farm", "bridge-tunnel"]
+    claim_priors(worlds)
+    return worlds
