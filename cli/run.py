@@ -339,8 +339,8 @@ def mission(
     prior: Annotated[Path | None, typer.Option(
         help="the prior exploration recording"
         + dflt("explore-ENV-SEED.mcap in recordings/; when it is missing, a full "
-               "exploration (vmnav explore) runs first: about 24 min simulated, minutes of "
-               "wall time"))]
+               "exploration (vmnav explore) runs first: 2.3 km, about 38 min simulated, "
+               "minutes of wall time"))]
     = None,
     runner: RunnerOpt = "zenoh",
     record: Annotated[Path | None,
