@@ -62,6 +62,29 @@ def test_registration_recovers_a_known_transform_of_a_simulated_scan_pair():
     assert np.all(np.linalg.eigvalsh(cov) > 0)
 
 
+def test_sampled_search_counts_are_the_points_near_the_target_at_each_shift():
+    # the search's counts (cells found per axis, one lookup per shift and point) against the
+    # plain count: each point moved by each shift, looked up in the raster if it lands on it
+    rng = np.random.default_rng(4)
+    target = rng.uniform(-20, 20, (300, 2))
+    source = rng.uniform(-60, 60, (120, 2))  # some land off the raster at some shifts
+    near, lo, cell = registration._near_target(target, 6.0, 1.5)
+    offsets = np.arange(-6.0, 6.0 + 1e-9, 0.5)
+    pose = (1.2, -0.7, 0.3)
+    counts = registration._counts(source, near, lo, cell, pose, offsets)
+    base = registration.transform(source, pose)
+    expected = np.zeros((len(offsets), len(offsets)), dtype=int)
+    for i, dx in enumerate(offsets):
+        for j, dy in enumerate(offsets):
+            for x, y in base:
+                cx = math.floor((x + dx - lo[0]) / cell)
+                cy = math.floor((y + dy - lo[1]) / cell)
+                if 0 <= cx < near.shape[0] and 0 <= cy < near.shape[1]:
+                    expected[i, j] += bool(near[cx, cy])
+    assert expected.min() < expected.max()  # shifts that differ
+    np.testing.assert_array_equal(counts, expected)
+
+
 def test_first_returns_give_one_point_per_beam_at_the_first_surface():
     # beam 3: a return spread over bins 39-41, centred on bin 40.3, and a second one behind it
     image = np.zeros((150, 8))

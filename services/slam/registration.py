@@ -135,15 +135,19 @@ def _near_target(target: np.ndarray, reach_m: float,
 def _counts(source: np.ndarray, near: np.ndarray, lo: np.ndarray, cell: float,
             pose: tuple[float, float, float], offsets: np.ndarray) -> np.ndarray:
     """Source points near the target for every (dx, dy) in offsets x offsets around `pose`:
-    a (n_dx, n_dy, n_points) lookup."""
+    a (n_dx, n_dy) count. A point's raster column depends on dx alone and its row on dy alone,
+    so the cells are found per axis (n_offsets x n_points each) and only the lookup is done per
+    (dx, dy, point); a cell off the raster counts as far (its padded border)."""
     base = transform(source, pose)
-    cx = np.floor((base[None, None, :, 0] + offsets[:, None, None] - lo[0]) / cell)
-    cy = np.floor((base[None, None, :, 1] + offsets[None, :, None] - lo[1]) / cell)
-    cx, cy = np.broadcast_arrays(cx.astype(int), cy.astype(int))
-    inside = (cx >= 0) & (cx < near.shape[0]) & (cy >= 0) & (cy < near.shape[1])
-    hits = np.zeros(cx.shape, dtype=bool)
-    hits[inside] = near[cx[inside], cy[inside]]
-    return hits.sum(axis=2)
+    cx = np.floor((base[None, :, 0] + offsets[:, None] - lo[0]) / cell)
+    cy = np.floor((base[None, :, 1] + offsets[:, None] - lo[1]) / cell)
+    padded = np.zeros((near.shape[0] + 2, near.shape[1] + 2), dtype=np.uint8)
+    padded[1:-1, 1:-1] = near
+    ix = np.clip(cx, -1, near.shape[0]).astype(np.intp) + 1  # (n_dx, n_points)
+    iy = np.clip(cy, -1, near.shape[1]).astype(np.intp) + 1  # (n_dy, n_points)
+    # flat cell index of every (dx, dy, point): row offset per dx plus column per dy
+    flat = (ix * padded.shape[1])[:, None, :] + iy[None, :, :]
+    return padded.ravel()[flat].sum(axis=2, dtype=np.int32).astype(np.int64)
 
 
 def thin(points: np.ndarray, max_points: int) -> np.ndarray:
