@@ -282,6 +282,9 @@ def bench_slam(world: str, laps: int, console: Console) -> dict[str, Any]:
     times: list[float] = []  # per keyframe: its update
     map_times: list[float] = []
     loop_stages: list[list[float]] = []  # per keyframe: the loop stages of the ticks after it
+    # per keyframe: the work of the ticks after it (its loop stages and its share of the
+    # marginals recomputed after a loop closure)
+    after: list[list[float]] = []
     cpus = os.sched_getaffinity(0) if hasattr(os, "sched_getaffinity") else None
     if cpus:
         os.sched_setaffinity(0, {min(cpus)})
@@ -301,10 +304,13 @@ def bench_slam(world: str, laps: int, console: Console) -> dict[str, Any]:
                         if m["name"] == "keyframe":
                             times.append(m["wall_s"])
                             loop_stages.append([])
+                            after.append([])
                         elif m["name"] == "map":
                             map_times.append(m["wall_s"])
-                        elif loop_stages:
-                            loop_stages[-1].append(m["wall_s"])
+                        elif after:
+                            after[-1].append(m["wall_s"])
+                            if m["name"] == "loop":
+                                loop_stages[-1].append(m["wall_s"])
             console.print(f"lap {lap + 1}/{laps}: {len(times)} keyframes")
     if cpus:
         os.sched_setaffinity(0, cpus)
@@ -316,7 +322,9 @@ def bench_slam(world: str, laps: int, console: Console) -> dict[str, Any]:
                   title=f"vmnav bench slam ({world}): ms, around N keyframes",
                   caption="update: registration + iSAM2 + marginals + PCM of the loops verified "
                   "since the last keyframe; stage: one stage of loop verification (one per tick "
-                  "between keyframes); +stages: a keyframe's update and its stages together; "
+                  "between keyframes); +stages: a keyframe's update and the work of the ticks "
+                  "after it together (its loop stages; after a loop closure, its share of the "
+                  "old marginals); "
                   "map: occupancy update and messages")
     missing: list[str] = []
     for at in (100, 500, 1000):
@@ -327,7 +335,7 @@ def bench_slam(world: str, laps: int, console: Console) -> dict[str, Any]:
         window, mwin = ms[span], map_ms[span]
         stages = [1e3 * np.array(s) for s in loop_stages[span]]
         flat = np.concatenate(stages) if any(len(s) for s in stages) else np.zeros(1)
-        total = window + np.array([s.sum() for s in stages])
+        total = window + np.array([1e3 * sum(s) for s in after[span]])
         row = {"median_ms": float(np.median(window)), "p99_ms": float(np.percentile(window, 99)),
                "loop_stage_median_ms": float(np.median(flat)),
                "loop_stage_p99_ms": float(np.percentile(flat, 99)),

@@ -317,7 +317,12 @@ class SlamConfig(_Section):
     pcm_window: int = Field(10, ge=1, description="keyframes a candidate waits for partners")
     marginals_recent: int = Field(30, ge=1, description="after a keyframe without loop "
                                   "closures, the marginals of this many keyframes before it "
-                                  "are recomputed (all of them after a loop closure)")
+                                  "are recomputed (after a loop closure too, and the older "
+                                  "ones over the ticks after it: marginals_per_tick)")
+    marginals_per_tick: int = Field(10, ge=0, description="after a loop closure, the "
+                                    "marginals older than the marginals_recent are "
+                                    "recomputed this many per tick between keyframes, newest "
+                                    "first (0: all at the loop's keyframe)")
     robust_kernel: str = Field("cauchy:1.0", description="for loop factors; '' for none")
     occupancy_resolution_m: float = Field(0.2, gt=0, description="paper: 0.2 m")
     occupancy_hit: float = Field(0.85, gt=0, description="log-odds added at a return")

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import math
 from pathlib import Path
 
 import gtsam
@@ -123,14 +124,72 @@ def test_loop_search_spread_over_ticks_finds_what_it_finds_at_once(runs):
     assert whole == sliced
 
 
-def test_an_exploration_with_a_revisit_closes_loops_and_beats_dead_reckoning(tmp_path):
+LAPS = str(Path(__file__).parent / "fixtures" / "pool-laps.toml")
+
+
+@pytest.fixture(scope="module")
+def laps_run(tmp_path_factory):
     # the basin driven a lap and a half: the second pass revisits the first in its heading
-    laps = str(Path(__file__).parent / "fixtures" / "pool-laps.toml")
-    cfg = load_config(run={"max_sim_time_s": 400.0}, mission={"world": laps},
+    path = tmp_path_factory.mktemp("laps") / "laps.mcap"
+    cfg = load_config(run={"max_sim_time_s": 400.0}, mission={"world": LAPS},
                       control={"pose_source": "slam/pose"})
-    result = launch("explore", graph("explore"), cfg, "inproc", tmp_path / "laps.mcap")
+    return path, launch("explore", graph("explore"), cfg, "inproc", path)
+
+
+def test_an_exploration_with_a_revisit_closes_loops_and_beats_dead_reckoning(laps_run):
+    path, result = laps_run
     assert result.status is not None and result.status.state == "reached"
-    report = slam_report(tmp_path / "laps.mcap")
+    report = slam_report(path)
     assert report.loops_accepted >= 3
     assert report.worst_loop_error_m < 1.0  # along what each loop measures
     assert report.graph_rmse_m < report.dead_reckoning_rmse_m
+
+
+def test_old_marginals_after_a_loop_closure_are_recomputed_over_the_ticks_after_it(laps_run):
+    # after a loop closure SLAM recomputes the recent marginals at once and the older ones a
+    # few per tick: until its turn a keyframe keeps its marginal from before the loop; when the
+    # pass ends, within ceil(old / per tick) ticks, every marginal is iSAM2's
+    from vmnav.shared.offline import feed_of
+
+    recent, per_tick = 3, 2
+    cfg = load_config(run={"max_sim_time_s": 400.0}, mission={"world": LAPS},
+                      slam={"marginals_recent": recent, "marginals_per_tick": per_tick})
+    slam = build("slam", RunContext("t", cfg, ("slam",), None, {}))
+    feed = feed_of(laps_run[0], tuple(slam.inputs), cfg.run.tick_ns, "slam")
+    passes, converged, budget, used, keyframes_at_loop = 0, 0, 0, 0, 0
+    for t in feed.ticks:
+        loops = sum(f.kind == "loop" for f in slam.backend.factors)
+        before = dict(slam.marginals)
+        keyframes = len(slam.keyframes)
+        outs = slam.step(t, feed.inboxes.get(t, []))
+        if sum(f.kind == "loop" for f in slam.backend.factors) > loops:
+            old = len(slam.keyframes) - 1 - recent
+            assert slam.marginals_pending
+            # published as they were before the loop, but for those loop closure has read
+            # since (recomputed then)
+            kept = [key for key in range(old) if slam.marginals[key] is before[key]]
+            assert kept
+            for key in set(range(old)) - set(kept):
+                np.testing.assert_allclose(slam.marginals[key], slam.backend.marginal(key),
+                                           rtol=1e-9, atol=1e-12)
+            graph = next(e.decode() for e in outs if e.topic == topics.SLAM_GRAPH)
+            for key in kept:
+                np.testing.assert_array_equal(np.reshape(graph.covariances[key], (3, 3)),
+                                              before[key])
+            passes += budget == 0
+            # ticks between keyframes it may take (a loop during a pass queues another pass)
+            budget += math.ceil(old / per_tick)
+            keyframes_at_loop = len(slam.keyframes)
+        elif len(slam.keyframes) == keyframes and budget:
+            used += 1
+            assert any(e.topic == topics.timing("slam") and
+                       json.loads(e.payload)["name"] == "marginals" for e in outs)
+            if not slam.marginals_pending:
+                assert used <= budget
+                if len(slam.keyframes) == keyframes_at_loop:  # the graph unchanged since
+                    converged += 1
+                    for key, cov in slam.marginals.items():
+                        np.testing.assert_allclose(cov, slam.backend.marginal(key), rtol=1e-9,
+                                                   atol=1e-12)
+                budget = used = 0
+    assert passes >= 1 and converged >= 1

@@ -102,6 +102,9 @@ class _View:
         s = self.sigmas[key]
         return np.diag([s**2, s**2, 0.01**2])
 
+    def marginal_bound(self, key):
+        return self.marginal(key)
+
     def submap(self, keys, frame):
         parts = [registration.transform(self.scans[k],
                                         tuple(frame.between(self.pose(k)).translation())

@@ -2,8 +2,9 @@
 
 inputs:  sensors/dvl, sensors/imu, sensors/sonar
 outputs: slam/pose (every tick), and per keyframe slam/graph, slam/scan, slam/occupancy,
-         slam/timing (wall time of the keyframe update, of the map update, and of each stage
-         of loop verification run in a tick between keyframes)
+         slam/timing (wall time of the keyframe update, of the map update, of each stage
+         of loop verification run in a tick between keyframes, and of each tick's share of
+         the marginals recomputed after a loop closure)
 
 Per keyframe (every `keyframe_distance_m` or `keyframe_angle_deg` of dead-reckoned motion):
   1. the sonar features since the last keyframe, carried into the new keyframe's frame by dead
@@ -15,6 +16,18 @@ Per keyframe (every `keyframe_distance_m` or `keyframe_angle_deg` of dead-reckon
   4. the new keyframe's loop candidates go to the `LoopCloser`, which verifies them one stage
      per tick until the next keyframe, so that no tick carries a whole loop search;
   5. the occupancy submap of the keyframe; submaps of keyframes the optimiser moved move along.
+
+Marginals: after a keyframe without loop closures only the `marginals_recent` keyframes before
+it are recomputed (information from a new odometry factor fades within a few keyframes). A loop
+closure changes every keyframe's marginal, but recomputing them all at its keyframe was that
+keyframe's largest cost past a few hundred keyframes: the recent ones are recomputed at once,
+the older ones `marginals_per_tick` per tick between keyframes after it, newest first (a loop
+joined while a pass is under way queues another pass). Until its turn an old keyframe keeps its
+marginal from before the loop, the larger one, in the published graph. Loop closure does not
+wait: it reads marginals computed since the loop (`marginal`: a stale one is recomputed when
+read), and gates the old keyframes first by the larger stale ones (`marginal_bound`), so that
+only those the gate may admit are recomputed. The schedule is a fixed rule of ticks and
+keyframes, so the result does not depend on wall time.
 
 From a prior (`load_prior`, a mission): the prior's keyframes, scans and factors come first (the
 paper's initial factor graph f^0), its occupancy map lies under the mission's submaps, the first
@@ -86,6 +99,13 @@ class Slam:
         self.marginals: dict[int, np.ndarray] = {}
         self._odo_cov = np.diag(np.square(cfg.odometry_sigmas))
         self.first_key = 0  # keyframes before it come from the prior
+        # the pass over old marginals after a loop closure: the next key it recomputes (-1:
+        # none under way), and whether a loop joined since it began (another pass then); a
+        # marginal is stale while it was computed before the latest loop closure
+        self._sweep_next = -1
+        self._sweep_again = False
+        self._loops_joined = 0
+        self._computed: dict[int, int] = {}  # key: self._loops_joined when computed
 
     def load_prior(self, graph: PoseGraph, scans: dict[int, KeyframeScan]) -> None:
         """Start from a prior exploration's graph and keyframe scans."""
@@ -190,7 +210,17 @@ class Slam:
                                     robust=cfg.robust_kernel))
         if loops:
             self.backend.update(extra_iterations=2)
-            self._refresh_marginals(0)
+            recent = key - cfg.marginals_recent
+            self._loops_joined += 1
+            if cfg.marginals_per_tick == 0 or recent <= 0:
+                self._refresh_marginals(0)
+            else:
+                # the recent ones now, the older ones over the ticks to come (module docstring)
+                self._refresh_marginals(recent)
+                if self._sweep_next < 0:
+                    self._sweep_next = recent - 1
+                else:
+                    self._sweep_again = True
         else:
             self.backend.update()
             # a keyframe joined by odometry (and ICP) changes the marginals of its recent
@@ -206,15 +236,48 @@ class Slam:
         return self.backend.pose(key)
 
     def marginal(self, key: int) -> np.ndarray:
+        # loop closure reads the current marginal: a stale one is recomputed now
+        if key in self.marginals and self._computed.get(key, 0) < self._loops_joined:
+            self._compute_marginal(key)
+        return self.marginals.get(key, np.zeros((3, 3)))
+
+    def marginal_bound(self, key: int) -> np.ndarray:
+        # the last one computed: marginals shrink as factors join, so a stale one is larger
         return self.marginals.get(key, np.zeros((3, 3)))
 
     def heading(self, key: int) -> float:
         # dead reckoning's heading is the IMU's (a prior's keyframes: their smoothed heading)
         return self.keyframes[key].dr.theta()
 
+    def _compute_marginal(self, key: int) -> None:
+        self.marginals[key] = self.backend.marginal(key)
+        self._computed[key] = self._loops_joined
+
     def _refresh_marginals(self, first: int) -> None:
         for k in self.keyframes[max(first, 0):]:
-            self.marginals[k.key] = self.backend.marginal(k.key)
+            self._compute_marginal(k.key)
+
+    @property
+    def marginals_pending(self) -> bool:
+        """Whether old marginals still wait for their recomputation after a loop closure."""
+        return self._sweep_next >= 0 or self._sweep_again
+
+    def _sweep_marginals(self) -> bool:
+        """One tick's share of the pass over old marginals after a loop closure: the next
+        `marginals_per_tick` stale ones (those loop closure read since are current); False
+        when no pass is under way."""
+        if self._sweep_next < 0 and self._sweep_again:
+            self._sweep_next = len(self.keyframes) - 1 - self.cfg.marginals_recent
+            self._sweep_again = False
+        if self._sweep_next < 0:
+            return False
+        done = 0
+        while self._sweep_next >= 0 and done < self.cfg.marginals_per_tick:
+            if self._computed.get(self._sweep_next, 0) < self._loops_joined:
+                self._compute_marginal(self._sweep_next)
+                done += 1
+            self._sweep_next -= 1
+        return True
 
     def _sequential_match(self, key: int, odometry: gtsam.Pose2) -> None:
         cfg = self.cfg
@@ -299,6 +362,10 @@ class Slam:
             if self.loops.step():
                 out.append(Envelope.wrap(topics.timing(self.name), t_ns,
                                          Timing(name="loop", wall_s=time.perf_counter() - wall0)))
+            wall0 = time.perf_counter()
+            if self._sweep_marginals():
+                out.append(Envelope.wrap(topics.timing(self.name), t_ns, Timing(
+                    name="marginals", wall_s=time.perf_counter() - wall0)))
         estimate = self._pose_estimate()
         if estimate is not None:
             out.append(Envelope.wrap(topics.SLAM_POSE, t_ns, estimate))

@@ -55,6 +55,10 @@ from vmnav.services.slam.pcm import LoopCandidate, consistent, max_clique
 from vmnav.shared.config import SlamConfig
 
 Pose = tuple[float, float, float]
+# a stale marginal (services/slam/core.py) can be a little smaller than the current one where the
+# graph was relinearised since (under 1 % in the marina's exploration): the gate by the bound
+# widens it by this
+BOUND_MARGIN = 1.05
 
 
 class GraphView(Protocol):
@@ -65,6 +69,8 @@ class GraphView(Protocol):
     def pose(self, key: int) -> gtsam.Pose2: ...
 
     def marginal(self, key: int) -> np.ndarray: ...  # body-frame 3x3
+
+    def marginal_bound(self, key: int) -> np.ndarray: ...  # at least as large, cheaper
 
     def heading(self, key: int) -> float: ...  # the keyframe's heading as the IMU measured it
 
@@ -183,6 +189,14 @@ class LoopCloser:
             if abs(old.between(here).theta()) > p.max_heading_rad:
                 continue
             dist = float(np.hypot(*(old.translation() - here.translation())))
+            if dist <= p.search_radius_m:
+                near.append((dist, j))
+                continue
+            # the gate by the bound first (with a margin for relinearisation), so that the
+            # marginal itself is read only where the gate may admit the keyframe
+            if dist > p.search_radius_m + BOUND_MARGIN * p.gate_sigmas * math.hypot(
+                    sigma_here, _xy_sigma(view.marginal_bound(j))):
+                continue
             gate = p.search_radius_m + p.gate_sigmas * math.hypot(
                 sigma_here, _xy_sigma(view.marginal(j)))
             if dist <= gate:
