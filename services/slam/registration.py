@@ -121,7 +121,8 @@ def icp(source: np.ndarray, target: np.ndarray, guess: tuple[float, float, float
 
 def _near_target(target: np.ndarray, reach_m: float,
                  inlier_m: float) -> tuple[np.ndarray, np.ndarray, float]:
-    """A raster (cell inlier_m / 2) of where a point lies within `inlier_m` of the target."""
+    """A raster (cell inlier_m / 2) of where a point lies within `inlier_m` of the target. It
+    reaches 35 m beyond `reach_m` on every side, so its border cells are all far from it."""
     cell = inlier_m / 2
     lo = target.min(axis=0) - reach_m - 35.0
     hi = target.max(axis=0) + reach_m + 35.0
@@ -137,17 +138,16 @@ def _counts(source: np.ndarray, near: np.ndarray, lo: np.ndarray, cell: float,
     """Source points near the target for every (dx, dy) in offsets x offsets around `pose`:
     a (n_dx, n_dy) count. A point's raster column depends on dx alone and its row on dy alone,
     so the cells are found per axis (n_offsets x n_points each) and only the lookup is done per
-    (dx, dy, point); a cell off the raster counts as far (its padded border)."""
+    (dx, dy, point); a point off the raster is clipped onto its border, which is far from the
+    target (`_near_target`)."""
     base = transform(source, pose)
     cx = np.floor((base[None, :, 0] + offsets[:, None] - lo[0]) / cell)
     cy = np.floor((base[None, :, 1] + offsets[:, None] - lo[1]) / cell)
-    padded = np.zeros((near.shape[0] + 2, near.shape[1] + 2), dtype=np.uint8)
-    padded[1:-1, 1:-1] = near
-    ix = np.clip(cx, -1, near.shape[0]).astype(np.intp) + 1  # (n_dx, n_points)
-    iy = np.clip(cy, -1, near.shape[1]).astype(np.intp) + 1  # (n_dy, n_points)
+    ix = np.clip(cx, 0, near.shape[0] - 1).astype(np.intp)  # (n_dx, n_points)
+    iy = np.clip(cy, 0, near.shape[1] - 1).astype(np.intp)  # (n_dy, n_points)
     # flat cell index of every (dx, dy, point): row offset per dx plus column per dy
-    flat = (ix * padded.shape[1])[:, None, :] + iy[None, :, :]
-    return padded.ravel()[flat].sum(axis=2, dtype=np.int32).astype(np.int64)
+    flat = (ix * near.shape[1])[:, None, :] + iy[None, :, :]
+    return near.ravel()[flat].sum(axis=2, dtype=np.int32).astype(np.int64)
 
 
 def thin(points: np.ndarray, max_points: int) -> np.ndarray:
