@@ -4,6 +4,8 @@ goal and planner) on a Dask cluster, resumable, and its figures and tables."""
 from __future__ import annotations
 
 import json
+import signal
+import threading
 import time
 from pathlib import Path
 from typing import Annotated
@@ -112,6 +114,13 @@ def run(
         client, cluster = connect(scheduler, workers, connect_timeout)
     n_workers = len(client.scheduler_info()["workers"])
     t0 = time.perf_counter()
+    stop = threading.Event()
+
+    def on_sigint(signum: int, frame: object) -> None:
+        stop.set()
+        raise KeyboardInterrupt
+
+    previous = signal.signal(signal.SIGINT, on_sigint)
     try:
         with Progress(TextColumn("[bold]trials"), BarColumn(), MofNCompleteColumn(),
                       TextColumn("{task.fields[counts]}"), TimeElapsedColumn(),
@@ -132,11 +141,14 @@ def run(
                            f"{counts.failed} failed ({counts.errors} errors)")
 
             counts = run_grid(client, out_dir, grid, settings, refs, record, retry_errors,
-                              on_event)
+                              on_event, stop)
     finally:
+        signal.signal(signal.SIGINT, previous)
         client.close()
         if cluster is not None:
             cluster.close()
+    if stop.is_set():  # a library may have caught the KeyboardInterrupt: Ctrl-C still ends it
+        raise KeyboardInterrupt
     wall = time.perf_counter() - t0
     rate = counts.done / wall * 3600 if wall > 0 else float("nan")
     console.print(

@@ -11,6 +11,7 @@ from __future__ import annotations
 import logging
 import os
 import signal
+import threading
 from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
@@ -88,8 +89,10 @@ Event = Callable[[str, Counts, dict[str, Any] | None], None]
 
 def run_grid(client, out: Path, grid: Grid, settings: Settings,  # type: ignore[no-untyped-def]
              worlds: dict[str, WorldRef], record: bool = False, retry_errors: bool = False,
-             on_event: Event | None = None) -> Counts:
-    """Run every trial of `grid` that OUT_DIR does not hold yet; write each result as it comes."""
+             on_event: Event | None = None, stop: threading.Event | None = None) -> Counts:
+    """Run every trial of `grid` that OUT_DIR does not hold yet; write each result as it comes.
+    `stop` set (by a SIGINT handler) ends the run with KeyboardInterrupt at the next result,
+    even where a library caught the KeyboardInterrupt the handler raised."""
     from distributed import as_completed
 
     def emit(kind: str, row: dict[str, Any] | None = None) -> None:
@@ -123,7 +126,7 @@ def run_grid(client, out: Path, grid: Grid, settings: Settings,  # type: ignore[
         futures.append(fut)
     pending = as_completed([*[f for f in priors.values() if f.key in kinds], *futures])
     try:
-        for fut in pending:
+        for fut in _until_stopped(pending, stop):
             kind, what = kinds[fut.key]
             if kind == "prior":
                 if fut.status == "finished":
@@ -143,6 +146,22 @@ def run_grid(client, out: Path, grid: Grid, settings: Settings,  # type: ignore[
     finally:
         client.cancel([*futures, *priors.values()])
     return counts
+
+
+def _until_stopped(pending, stop: threading.Event | None):  # type: ignore[no-untyped-def]
+    """The futures of `pending` as they complete, checking `stop` every 0.1 s while waiting."""
+    if stop is None:
+        yield from pending
+        return
+    while True:
+        if stop.is_set():
+            raise KeyboardInterrupt
+        if pending.has_ready():
+            yield next(pending)
+        elif pending.is_empty():
+            return
+        else:
+            stop.wait(0.1)
 
 
 def _trial_result(fut, trial: Trial, prior_fut) -> TrialResult:  # type: ignore[no-untyped-def]
