@@ -276,8 +276,11 @@ def _explore(env: str, seed: int, out_file: Path, cmd: RunCommand,
         f"factors, loop closures {report.loops_accepted} accepted / {report.loops_rejected} "
         f"rejected; position RMSE: SLAM {report.slam_rmse_m:.2f} m online, "
         f"{report.graph_rmse_m:.2f} m in the final graph, dead reckoning "
-        f"{report.dead_reckoning_rmse_m:.2f} m; {worst}; mean NEES {report.mean_nees:.2f} "
-        f"(2-DOF); recorded to {out_file}")
+        f"{report.dead_reckoning_rmse_m:.2f} m; after the best rigid fit to the truth (ATE): "
+        f"graph {report.graph_ate_m:.2f} m, dead reckoning {report.dead_reckoning_ate_m:.2f} m; "
+        f"the first keyframe's heading {report.anchor_heading_error_deg:+.2f} deg off, which "
+        f"alone turns the map {report.anchor_floor_m:.2f} m (RMSE) about the start; {worst}; "
+        f"mean NEES {report.mean_nees:.2f} (2-DOF); recorded to {out_file}")
     return summary
 
 

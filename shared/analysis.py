@@ -6,6 +6,7 @@ Nothing here runs inside a service: these are the numbers summaries, plots and r
 from __future__ import annotations
 
 import json
+import math
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -129,6 +130,16 @@ class SlamReport:
     worst_loop_error_m: float  # accepted loop measurement against the truth (along what it fixes)
     mean_nees: float  # final graph's keyframe positions, 2-DOF (expected value 2)
     online_nees: float  # slam/pose positions against the truth, 2-DOF (expected value 2)
+    # the first keyframe's heading against the truth: nothing in the paper's model (prior,
+    # odometry, ICP, loops) observes it after the start, so it turns the whole map about the
+    # start; anchor_floor_m is the graph RMSE that this turn alone gives with every relative
+    # pose right: the part of graph_rmse_m that no loop closure can remove
+    anchor_heading_error_deg: float
+    anchor_floor_m: float
+    # the final graph's RMSE after the rigid motion (rotation and translation) that best fits
+    # it to the truth: the absolute trajectory error (ATE), what the relative poses got wrong
+    graph_ate_m: float
+    dead_reckoning_ate_m: float  # the same for dead reckoning, at every DVL sample
 
     def to_json(self) -> dict[str, float | None]:
         return _json_figures(self.__dict__)
@@ -191,7 +202,9 @@ def slam_report(path: Path, allow_truncated: bool = False) -> SlamReport:
         e = xy - truth[:2]
         online.append(float(e @ np.linalg.solve(cov[:2, :2], e)))
     kinds = [f.kind for f in graph.factors]
-    kf_err = np.array(graph.poses)[:, :2] - truth_kf[:, :2]
+    poses = np.array(graph.poses)
+    kf_err = poses[:, :2] - truth_kf[:, :2]
+    anchor = math.remainder(poses[0, 2] - truth_kf[0, 2], math.tau)
     return SlamReport(
         distance_m=run.truth.length_m, keyframes=len(graph.keys),
         icp_factors=kinds.count("icp"), loops_accepted=kinds.count("loop"),
@@ -199,7 +212,35 @@ def slam_report(path: Path, allow_truncated: bool = False) -> SlamReport:
         graph_rmse_m=float(np.sqrt(np.mean(np.sum(kf_err**2, axis=1)))),
         dead_reckoning_rmse_m=dr_rmse, worst_loop_error_m=worst,
         mean_nees=float(np.mean(nees)) if nees else float("nan"),
-        online_nees=float(np.mean(online)) if online else float("nan"))
+        online_nees=float(np.mean(online)) if online else float("nan"),
+        anchor_heading_error_deg=math.degrees(anchor),
+        anchor_floor_m=rotation_floor_m(truth_kf[:, :2], anchor),
+        graph_ate_m=aligned_rmse_m(poses[:, :2], truth_kf[:, :2]),
+        dead_reckoning_ate_m=_dead_reckoning_ate_m(run))
+
+
+def _dead_reckoning_ate_m(run: RunData) -> float:
+    if len(run.dvl) < 2 or len(run.imu) < 1 or len(run.truth.xy) < 2:
+        return float("nan")
+    dr = dead_reckoning(run.dvl, run.imu, run.truth.xy[0])
+    idx = np.clip(np.searchsorted(run.truth.stamps_ns, run.dvl[:, 0]), 0, len(run.truth.xy) - 1)
+    return aligned_rmse_m(dr, run.truth.xy[idx])
+
+
+def rotation_floor_m(truth_xy: np.ndarray, angle_rad: float) -> float:
+    """RMSE of the trajectory `truth_xy` turned by `angle_rad` about its first point."""
+    d = truth_xy - truth_xy[0]
+    return float(abs(2.0 * math.sin(angle_rad / 2.0)) * np.sqrt(np.mean(np.sum(d**2, axis=1))))
+
+
+def aligned_rmse_m(est_xy: np.ndarray, truth_xy: np.ndarray) -> float:
+    """RMSE of `est_xy` after the rotation and translation that best fit it to `truth_xy`
+    (least squares, the absolute trajectory error of SLAM benchmarks)."""
+    a, b = est_xy - est_xy.mean(axis=0), truth_xy - truth_xy.mean(axis=0)
+    u, _, vt = np.linalg.svd(a.T @ b)
+    d = np.sign(np.linalg.det(u @ vt))
+    rot = (u @ np.diag([1.0, d]) @ vt).T  # maps a onto b
+    return float(np.sqrt(np.mean(np.sum((a @ rot.T - b) ** 2, axis=1))))
 
 
 def loop_error_m(f: Any, truth_j: np.ndarray, truth_i: np.ndarray,
