@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 from pathlib import Path
 
 from rich.console import Console
@@ -26,13 +27,14 @@ def _vmaps(out_dir: Path):  # type: ignore[no-untyped-def]
 def write_report(out_dir: Path, dest: Path, console: Console) -> list[Path]:
     from vmnav.cli.experiment_plots import plot_curves, plot_virtual_map
     from vmnav.shared.experiment import (
+        PRIORS_DIR,
         SETTINGS_FILE,
         WORLDS_DIR,
         ExperimentError,
         read_series,
         read_trials,
     )
-    from vmnav.shared.experiment_report import markdown, summary_table, table_one
+    from vmnav.shared.experiment_report import markdown, prior_table, summary_table, table_one
     from vmnav.shared.world import load_world
 
     if not (out_dir / SETTINGS_FILE).exists():
@@ -52,7 +54,10 @@ def write_report(out_dir: Path, dest: Path, console: Console) -> list[Path]:
                      uncertainty_mean=("uncertainty_mean", "mean"), rmse_m=("rmse_m", "mean"),
                      distance_m=("distance_m", "mean"), revisits=("revisits", "mean"))
                 .reset_index())
-    for name, df in (("summary", summary), ("table1", table), ("planners", outcomes)):
+    priors = prior_table([json.loads(p.read_text())
+                          for p in sorted((out_dir / PRIORS_DIR).glob("explore-*.json"))])
+    for name, df in (("summary", summary), ("table1", table), ("planners", outcomes),
+                     ("priors", priors)):
         for suffix, text in ((".csv", df.to_csv(index=False)), (".md", markdown(df))):
             path = dest / f"{name}{suffix}"
             path.write_text(text)

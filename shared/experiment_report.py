@@ -123,3 +123,25 @@ def markdown(df, floats: str = "{:.3f}") -> str:  # type: ignore[no-untyped-def]
     lines += ["| " + " | ".join(cell(v) for v in row) + " |"
               for row in df.itertuples(index=False)]
     return "\n".join(lines) + "\n"
+
+
+PRIOR_COLUMNS = (
+    "env", "seed", "keyframes", "loops_accepted", "graph_rmse_m", "slam_rmse_m",
+    "dead_reckoning_rmse_m", "dr_over_graph", "graph_ate_m", "dead_reckoning_ate_m",
+    "dr_over_graph_ate", "anchor_heading_error_deg", "anchor_floor_m", "worst_loop_error_m",
+    "mean_nees", "online_nees")
+
+
+def prior_table(summaries: list[dict]):  # type: ignore[no-untyped-def,type-arg]
+    """One row per prior exploration from its summary (OUT_DIR/priors/*.json): its SLAM
+    against the truth and dead reckoning, raw and after the best rigid fit (ATE), and the
+    first keyframe's heading error with the RMSE it alone gives. A figure an older summary
+    lacks is NaN."""
+    import pandas as pd
+
+    df = pd.DataFrame(summaries).reindex(columns=[c for c in PRIOR_COLUMNS
+                                                  if not c.startswith("dr_over")])
+    df["dr_over_graph"] = df.dead_reckoning_rmse_m / df.graph_rmse_m
+    df["dr_over_graph_ate"] = df.dead_reckoning_ate_m / df.graph_ate_m
+    return df.reindex(columns=list(PRIOR_COLUMNS)).sort_values(["env", "seed"]).reset_index(
+        drop=True)

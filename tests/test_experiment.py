@@ -95,7 +95,8 @@ def test_experiment_numbers_equal_those_of_explore_and_mission(experiment, tmp_p
     explored = last_json(proc)
     stored = json.loads((out / "priors" / "explore-pool-0.json").read_text())
     for key in ("state", "sim_time_s", "keyframes", "icp_factors", "loops_accepted",
-                "slam_rmse_m", "graph_rmse_m", "mean_nees"):
+                "slam_rmse_m", "graph_rmse_m", "mean_nees", "graph_ate_m",
+                "dead_reckoning_ate_m", "anchor_heading_error_deg", "anchor_floor_m"):
         assert stored[key] == explored[key], key
     trials = read_trials(out).set_index("key")
     for planner, seed in (("vm", 1),):  # a seed of the grown grid; one mission keeps it short
@@ -119,7 +120,7 @@ def test_report_draws_figures_and_tables_from_the_tables(experiment, tmp_path):
     proc = run_cli("experiment", "report", str(out), "--out", str(dest), timeout=120, check=True)
     written = {Path(line).name for line in proc.stdout.split()}
     for name in ("curves-pool.png", "curves-pool.svg", "vmap-pool-0.png", "vmap-pool-0.svg",
-                 "table1.md", "table1.csv", "summary.md", "summary.csv"):
+                 "table1.md", "table1.csv", "summary.md", "summary.csv", "priors.md", "priors.csv"):
         assert name in written and (dest / name).stat().st_size > 100, name
     assert (dest / "curves-pool.svg").read_text().lstrip().startswith("<?xml")
     trials = read_trials(out)
@@ -133,6 +134,14 @@ def test_report_draws_figures_and_tables_from_the_tables(experiment, tmp_path):
     assert "| vm |" in (dest / "table1.md").read_text()
     summary = pd.read_csv(dest / "summary.csv")
     assert list(summary.pair) == ["vm/sd"] and summary.pairs[0] == 2
+    # the prior's SLAM figures, raw and after the rigid fit, as its exploration reported them
+    priors = pd.read_csv(dest / "priors.csv")
+    stored = json.loads((out / "priors" / "explore-pool-0.json").read_text())
+    assert list(priors.env) == ["pool"] and list(priors.seed) == [0]
+    for key in ("graph_rmse_m", "graph_ate_m", "dead_reckoning_ate_m", "anchor_floor_m"):
+        assert priors[key][0] == pytest.approx(stored[key]), key
+    assert priors.dr_over_graph_ate[0] == pytest.approx(
+        stored["dead_reckoning_ate_m"] / stored["graph_ate_m"])
     vm, sd = (trials[trials.planner == p].sort_values("seed") for p in ("vm", "sd"))
     assert summary.uncertainty_mean_ratio[0] == pytest.approx(
         vm.uncertainty_mean.mean() / sd.uncertainty_mean.mean())
