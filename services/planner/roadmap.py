@@ -31,34 +31,31 @@ class ClearanceMap:
     the occupancy grid that is likely occupied. Cells never observed count as free."""
 
     def __init__(self, occupancy: OccupancyGrid, occupied_percent: int, clearance_m: float,
-                 bounds_m: tuple[float, float, float, float]) -> None:
+                 bounds_m: tuple[float, float, float, float],
+                 _distance: tuple[np.ndarray, np.ndarray | None] | None = None) -> None:
         self.bounds = bounds_m
         self.origin = np.asarray(occupancy.origin_xy, dtype=float)
         self.res = float(occupancy.resolution_m)
-        grid = np.asarray(occupancy.occupancy)
-        self.obstacle = grid >= occupied_percent
-        self.distance = (ndimage.distance_transform_edt(~self.obstacle) * self.res
-                         if self.obstacle.any() else None)
-        self._set_clearance(clearance_m)
+        if _distance is None:
+            obstacle = np.asarray(occupancy.occupancy) >= occupied_percent
+            _distance = (obstacle, ndimage.distance_transform_edt(~obstacle) * self.res
+                         if obstacle.any() else None)
+        self.obstacle, self.distance = _distance
         self.shape = self.obstacle.shape
-
-    def _set_clearance(self, clearance_m: float) -> None:
         self.clearance_m = float(clearance_m)
         if self.distance is not None:
             # a cell is blocked when any part of it may lie within the clearance
             self.blocked = self.distance <= clearance_m + self.res * math.sqrt(0.5)
         else:
             self.blocked = np.zeros_like(self.obstacle)
+        self._occupancy, self._occupied_percent = occupancy, occupied_percent
 
     def widened(self, clearance_m: float) -> ClearanceMap:
         """The same map with another clearance (the distance transform is shared)."""
         if clearance_m == self.clearance_m:
             return self
-        other = object.__new__(ClearanceMap)
-        other.bounds, other.origin, other.res = self.bounds, self.origin, self.res
-        other.obstacle, other.distance, other.shape = self.obstacle, self.distance, self.shape
-        other._set_clearance(clearance_m)
-        return other
+        return ClearanceMap(self._occupancy, self._occupied_percent, clearance_m, self.bounds,
+                            _distance=(self.obstacle, self.distance))
 
     def cells(self, xy: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """(flat cell index or -1 outside the grid, inside-the-bounds mask) of points (N, 2)."""
