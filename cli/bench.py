@@ -281,10 +281,9 @@ def bench_slam(world: str, laps: int, console: Console) -> dict[str, Any]:
     slam = build("slam", RunContext("bench", cfg, ("slam",), None, {}))
     times: list[float] = []  # per keyframe: its update
     map_times: list[float] = []
-    loop_stages: list[list[float]] = []  # per keyframe: the loop stages of the ticks after it
-    # per keyframe: the work of the ticks after it (its loop stages and its share of the
-    # marginals recomputed after a loop closure)
-    after: list[list[float]] = []
+    # per keyframe: the work of the ticks after it, (timing name, wall s): its loop stages
+    # ("loop") and its share of the marginals recomputed after a loop closure
+    after: list[list[tuple[str, float]]] = []
     cpus = os.sched_getaffinity(0) if hasattr(os, "sched_getaffinity") else None
     if cpus:
         os.sched_setaffinity(0, {min(cpus)})
@@ -303,14 +302,11 @@ def bench_slam(world: str, laps: int, console: Console) -> dict[str, Any]:
                         m = json.loads(out.payload)
                         if m["name"] == "keyframe":
                             times.append(m["wall_s"])
-                            loop_stages.append([])
                             after.append([])
                         elif m["name"] == "map":
                             map_times.append(m["wall_s"])
                         elif after:
-                            after[-1].append(m["wall_s"])
-                            if m["name"] == "loop":
-                                loop_stages[-1].append(m["wall_s"])
+                            after[-1].append((m["name"], m["wall_s"]))
             console.print(f"lap {lap + 1}/{laps}: {len(times)} keyframes")
     if cpus:
         os.sched_setaffinity(0, cpus)
@@ -333,9 +329,9 @@ def bench_slam(world: str, laps: int, console: Console) -> dict[str, Any]:
             continue
         span = slice(max(0, at - 25), at + 25)
         window, mwin = ms[span], map_ms[span]
-        stages = [1e3 * np.array(s) for s in loop_stages[span]]
-        flat = np.concatenate(stages) if any(len(s) for s in stages) else np.zeros(1)
-        total = window + np.array([1e3 * sum(s) for s in after[span]])
+        stages = [1e3 * wall for work in after[span] for name, wall in work if name == "loop"]
+        flat = np.array(stages) if stages else np.zeros(1)
+        total = window + np.array([1e3 * sum(wall for _, wall in work) for work in after[span]])
         row = {"median_ms": float(np.median(window)), "p99_ms": float(np.percentile(window, 99)),
                "loop_stage_median_ms": float(np.median(flat)),
                "loop_stage_p99_ms": float(np.percentile(flat, 99)),
