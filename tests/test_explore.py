@@ -143,6 +143,12 @@ def test_an_exploration_with_a_revisit_closes_loops_and_beats_dead_reckoning(lap
     assert report.loops_accepted >= 3
     assert report.worst_loop_error_m < 1.0  # along what each loop measures
     assert report.graph_rmse_m < report.dead_reckoning_rmse_m
+    # after the best rigid fit no error is larger than before it, and the graph's shape is
+    # better than dead reckoning's
+    assert report.graph_ate_m <= report.graph_rmse_m
+    assert report.dead_reckoning_ate_m <= report.dead_reckoning_rmse_m
+    assert report.graph_ate_m < report.dead_reckoning_ate_m
+    assert abs(report.anchor_heading_error_deg) < 3.0
 
 
 def test_old_marginals_after_a_loop_closure_are_recomputed_over_the_ticks_after_it(laps_run):
