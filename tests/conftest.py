@@ -36,6 +36,33 @@ def toy_run(runner: str, path: Path, cfg: VmnavConfig | None = None,
     return launch(graph_name, graph(graph_name), cfg or toy_config(), runner, path, on_tick)
 
 
+def attached_demo(tmp_path: Path, run_id: str, services: list[list[str]]) -> Path:
+    """A 5 s toy demo whose launcher hosts a Zenoh router and starts nothing: `services` (argv
+    lists; "{endpoint}" in them is the router's endpoint) join it as processes of their own.
+    Every process must end with 0; returns the recording."""
+    from vmnav.shared.zenoh_runner import free_port
+
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    router = tmp_path / "router.json5"
+    router.write_text(f'{{ mode: "router", listen: {{ endpoints: ["{endpoint}"] }},'
+                      ' scouting: { multicast: { enabled: false } } }')
+    record = tmp_path / f"{run_id}.mcap"
+    procs = [subprocess.Popen([a.replace("{endpoint}", endpoint) for a in argv],
+                              stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+             for argv in services]
+    try:
+        proc = run_cli("demo", "--attach", "--run-id", run_id, "--zenoh-config", str(router),
+                       "--max-sim-time", "5", "--record", str(record))
+        assert proc.returncode == 0, proc.stderr
+        for p in procs:
+            p.wait(timeout=60)
+            assert p.returncode == 0, p.stderr.read()
+    finally:
+        for p in procs:
+            p.kill()
+    return record
+
+
 POOL = str(Path(__file__).parent / "fixtures" / "pool.toml")
 
 

@@ -15,7 +15,7 @@ from vmnav.shared import __version__
 from vmnav.shared.recording import payload_digest
 from vmnav.shared.zenoh_runner import free_port
 
-from .conftest import VMNAV, run_cli, toy_config, toy_run
+from .conftest import VMNAV, attached_demo, run_cli, toy_config, toy_run
 
 REPO = Path(__file__).resolve().parents[1]
 
@@ -107,27 +107,9 @@ def test_demo_json_summary_is_the_last_line(tmp_path):
 def test_services_started_elsewhere_join_an_attached_launcher(tmp_path):
     """The compose.yaml topology without Docker: the launcher hosts a router from a Zenoh config
     file and starts nothing; three `vmnav service` processes join it."""
-    port = free_port()
-    router = tmp_path / "router.json5"
-    router.write_text(f'{{ mode: "router", listen: {{ endpoints: ["tcp/127.0.0.1:{port}"] }},'
-                      ' scouting: { multicast: { enabled: false } } }')
-    record = tmp_path / "attached.mcap"
-    services = [
-        subprocess.Popen([*VMNAV, "service", name, "--namespace", "attached", "--connect",
-                          f"tcp/127.0.0.1:{port}"], stdout=subprocess.PIPE,
-                         stderr=subprocess.PIPE, text=True)
-        for name in ("toy-plant", "toy-controller", "recorder")
-    ]
-    try:
-        proc = run_cli("demo", "--attach", "--run-id", "attached", "--zenoh-config", str(router),
-                       "--max-sim-time", "5", "--record", str(record))
-        assert proc.returncode == 0, proc.stderr
-        for svc in services:
-            svc.wait(timeout=60)
-            assert svc.returncode == 0, svc.stderr.read()
-    finally:
-        for svc in services:
-            svc.kill()
+    record = attached_demo(tmp_path, "attached", [
+        [*VMNAV, "service", name, "--namespace", "attached", "--connect", "{endpoint}"]
+        for name in ("toy-plant", "toy-controller", "recorder")])
     alone = tmp_path / "alone.mcap"
     toy_run("inproc", alone, toy_config(sim_s=5.0))
     assert payload_digest(record) == payload_digest(alone)
