@@ -303,7 +303,10 @@ def test_ctrl_c_leaves_out_dir_consistent_and_the_next_run_finishes(tmp_path):
     out = tmp_path / "out"
     cmd = [sys.executable, "-m", "vmnav.cli", "experiment", "run", str(out), *GRID,
            "--trials", "3", "--workers", "2", "--record"]
-    run = _start(cmd, tmp_path / "run.log")
+    # as a terminal starts it: with Ctrl-C's default action, whatever this process inherited
+    # (a background job of a script ignores SIGINT, and a child inherits that)
+    run = _start(cmd, tmp_path / "run.log",
+                 preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))
     try:
         deadline = time.monotonic() + 600
         while not list((out / "trials").glob("*.parquet")) and time.monotonic() < deadline:
