@@ -28,7 +28,9 @@ websockets = pytest.importorskip("websockets")
 SUBPROTOCOLS = ["foxglove.sdk.v1", "foxglove.websocket.v1"]
 WANTED = {"/sensors/sonar": 3, "/sim/truth": 3, "/viz/tf": 3, "/viz/scene": 1,
           "/mission/goal": 1}  # topic: messages to decode (the goal and the scene: sent once)
-DRIVE = ["drive", "tests/fixtures/pool.toml", "--max-sim-time", "20", "--seed", "0"]
+# 40 s simulated: a subscription the SDK turns down is asked again after a second, and the run
+# must still be going then
+DRIVE = ["drive", "tests/fixtures/pool.toml", "--max-sim-time", "40", "--seed", "0"]
 
 
 def _free_port() -> int:
