@@ -103,12 +103,21 @@ def cross_track_errors(xy: np.ndarray, route: np.ndarray) -> np.ndarray:
 
 def dead_reckoning_error(run: RunData) -> tuple[np.ndarray, np.ndarray]:
     """(distance travelled, dead-reckoning position error) at every DVL sample, in metres."""
-    if len(run.dvl) < 2 or len(run.imu) < 1 or len(run.truth.xy) < 2:
+    dr = _dead_reckoned(run)
+    if dr is None:
         return np.zeros(0), np.zeros(0)
+    xy, idx = dr
+    along = arc_lengths(run.truth.xy)
+    return along[idx], np.hypot(*(xy - run.truth.xy[idx]).T)
+
+
+def _dead_reckoned(run: RunData) -> tuple[np.ndarray, np.ndarray] | None:
+    """Dead reckoning at every DVL sample and the truth sample of each (None: too short)."""
+    if len(run.dvl) < 2 or len(run.imu) < 1 or len(run.truth.xy) < 2:
+        return None
     dr = dead_reckoning(run.dvl, run.imu, run.truth.xy[0])
     idx = np.clip(np.searchsorted(run.truth.stamps_ns, run.dvl[:, 0]), 0, len(run.truth.xy) - 1)
-    along = arc_lengths(run.truth.xy)
-    return along[idx], np.hypot(*(dr - run.truth.xy[idx]).T)
+    return dr, idx
 
 
 def error_at_distance(distance: np.ndarray, error: np.ndarray, at_m: float) -> float:
@@ -179,8 +188,12 @@ def slam_report(path: Path, allow_truncated: bool = False) -> SlamReport:
     est = run.estimate
     truth_at_est = _truth_pose_at(run, est.stamps_ns)
     slam_rmse = float(np.sqrt(np.mean(np.sum((est.xy - truth_at_est[:, :2]) ** 2, axis=1))))
-    distance, dr_err = dead_reckoning_error(run)
-    dr_rmse = float(np.sqrt(np.mean(dr_err**2))) if len(dr_err) else float("nan")
+    dr = _dead_reckoned(run)  # integrated once for both figures
+    dr_rmse = dr_ate = float("nan")
+    if dr is not None:
+        dr_xy, dr_truth = dr[0], run.truth.xy[dr[1]]
+        dr_rmse = float(np.sqrt(np.mean(np.sum((dr_xy - dr_truth) ** 2, axis=1))))
+        dr_ate = aligned_rmse_m(dr_xy, dr_truth)
     stamps = np.array(graph.stamps_ns)
     truth_kf = _truth_pose_at(run, stamps)
     key_index = {k: i for i, k in enumerate(graph.keys)}
@@ -216,15 +229,7 @@ def slam_report(path: Path, allow_truncated: bool = False) -> SlamReport:
         anchor_heading_error_deg=math.degrees(anchor),
         anchor_floor_m=rotation_floor_m(truth_kf[:, :2], anchor),
         graph_ate_m=aligned_rmse_m(poses[:, :2], truth_kf[:, :2]),
-        dead_reckoning_ate_m=_dead_reckoning_ate_m(run))
-
-
-def _dead_reckoning_ate_m(run: RunData) -> float:
-    if len(run.dvl) < 2 or len(run.imu) < 1 or len(run.truth.xy) < 2:
-        return float("nan")
-    dr = dead_reckoning(run.dvl, run.imu, run.truth.xy[0])
-    idx = np.clip(np.searchsorted(run.truth.stamps_ns, run.dvl[:, 0]), 0, len(run.truth.xy) - 1)
-    return aligned_rmse_m(dr, run.truth.xy[idx])
+        dead_reckoning_ate_m=dr_ate)
 
 
 def rotation_floor_m(truth_xy: np.ndarray, angle_rad: float) -> float:
