@@ -393,21 +393,24 @@ def build_virtual_map(path: Path) -> BuiltVirtualMap:
 
     from vmnav.services.mapper.builder import build
     from vmnav.services.mapper.service import params_of
+    from vmnav.shared import occupancy_feed
     from vmnav.shared.config import load_config
     from vmnav.shared.errors import RecordingError
 
-    wanted = (topics.SLAM_GRAPH, topics.SLAM_OCCUPANCY)
-    last = {}
+    graph_env, occupancy = None, None
     for env in iter_envelopes(path):
-        if env.topic in wanted:
-            last[env.topic] = env
-    missing = [t for t in wanted if t not in last]
+        if env.topic == topics.SLAM_GRAPH:
+            graph_env = env
+        elif env.topic in occupancy_feed.TOPICS:
+            occupancy = occupancy_feed.follow(occupancy, env)
+    missing = [t for t, v in ((topics.SLAM_GRAPH, graph_env),
+                              (topics.SLAM_OCCUPANCY, occupancy)) if v is None]
     if missing:
         raise RecordingError(f"{path} has no {' or '.join(missing)}: record an exploration "
                              "first (vmnav explore ENV)")
     cfg = recorded_config(path) or load_config()
-    graph, occupancy = last[topics.SLAM_GRAPH].decode(), last[topics.SLAM_OCCUPANCY].decode()
-    stamp = max(e.stamp_ns for e in last.values())
+    graph = graph_env.decode()
+    stamp = max(graph_env.stamp_ns, occupancy.stamp_ns)
     t0 = time.perf_counter()
     vm = build(graph, occupancy, params_of(cfg), stamp)
     return BuiltVirtualMap(vm, graph, cfg, stamp, time.perf_counter() - t0)

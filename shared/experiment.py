@@ -349,16 +349,23 @@ def _config_file(settings: Settings) -> Path:
 
 def slim_prior(recording: Path, out: Path) -> None:
     """What a mission reads of an exploration (`shared/prior.py`), with its metadata."""
+    from vmnav.shared import occupancy_feed
+    from vmnav.shared.bus import Envelope
     from vmnav.shared.recording import RecordingWriter, iter_envelopes, read_metadata
 
-    last = {}
+    last, occupancy = {}, None
     writer = RecordingWriter(out, read_metadata(recording))
     try:
         for env in iter_envelopes(recording):
             if env.topic == topics.SLAM_SCAN:
                 writer.write(env)
-            elif env.topic in (topics.SLAM_GRAPH, topics.SLAM_OCCUPANCY):
+            elif env.topic == topics.SLAM_GRAPH:
                 last[env.topic] = env
+            elif env.topic in occupancy_feed.TOPICS:
+                occupancy = occupancy_feed.follow(occupancy, env)
+        if occupancy is not None:  # the patches made whole: the slim prior has one grid
+            last[topics.SLAM_OCCUPANCY] = Envelope.wrap(topics.SLAM_OCCUPANCY,
+                                                        occupancy.stamp_ns, occupancy)
         for env in sorted(last.values(), key=lambda e: e.stamp_ns):
             writer.write(env)
     finally:

@@ -47,7 +47,9 @@ class LiveServer:
 
     A client that subscribes late still gets what is sent once or rarely (the goal, the virtual
     map, the structures): on each subscription the topic's last message is sent again, and for
-    `/viz/scene` every entity it has shown so far."""
+    `/viz/scene` every entity it has shown so far. The occupancy map goes out whole on
+    `/slam/occupancy` at every keyframe: the patches SLAM publishes between its whole grids
+    (shared/occupancy_feed.py) are applied here, so the live map is never behind."""
 
     def __init__(self, host: str, port: int, viz: Any | None) -> None:
         import foxglove
@@ -62,6 +64,7 @@ class LiveServer:
         self._channels: dict[str, Any] = {}
         self._last: dict[str, tuple[bytes, int]] = {}
         self._scene: dict[str, Any] = {}  # entity id -> the SceneEntity last sent
+        self._occupancy: Any = None  # the whole grid, the patches applied
 
     def _channel(self, topic: str, extra: dict[str, str]) -> Any:
         ch = self._channels.get(topic)
@@ -76,7 +79,15 @@ class LiveServer:
         return ch
 
     def publish(self, envs: list[Envelope]) -> None:
+        from vmnav.shared import occupancy_feed
+
         derived = self.viz.feed(envs) if self.viz is not None else []
+        for env in envs:
+            if env.topic in occupancy_feed.TOPICS:
+                self._occupancy = occupancy_feed.follow(self._occupancy, env)
+                if env.topic == topics.SLAM_OCCUPANCY_PATCH and self._occupancy is not None:
+                    derived.append(Envelope.wrap(topics.SLAM_OCCUPANCY, env.stamp_ns,
+                                                 self._occupancy))
         for env in [*envs, *derived]:
             try:
                 cls = topics.message_type(env.topic)

@@ -451,6 +451,34 @@ class OccupancyGrid(ProtoMessage):
         origin = (proto.pose.position.x, proto.pose.position.y)
         return cls(_stamp_of(proto), origin, proto.cell_size.x, grid.copy())
 
+    def patched(self, patch: OccupancyGrid) -> OccupancyGrid:
+        """This grid with `patch` written over it, grown to cover both, stamped as the patch.
+
+        A patch (`slam/occupancy_patch`) is a window of the grid on the same cell lattice: every
+        cell that changed since the previous message lies inside it, and every cell of it is
+        the new value. An empty patch (no cell changed) leaves the cells as they are. The result
+        is a new grid: a grid once received is never changed."""
+        if patch.occupancy.size == 0:
+            return dataclasses.replace(self, stamp_ns=patch.stamp_ns)
+        if self.occupancy.size == 0:
+            return patch
+        res = self.resolution_m
+        if abs(patch.resolution_m - res) > 1e-9 * res:
+            raise MessageError(f"an occupancy patch of {patch.resolution_m} m cells cannot "
+                               f"update a grid of {res} m cells")
+        c0, r0 = (int(round((p - o) / res)) for p, o in zip(patch.origin_xy, self.origin_xy,
+                                                              strict=True))
+        (rows, cols), (prow, pcol) = self.occupancy.shape, patch.occupancy.shape
+        lo_r, lo_c = min(0, r0), min(0, c0)
+        hi_r, hi_c = max(rows, r0 + prow), max(cols, c0 + pcol)
+        grid = np.full((hi_r - lo_r, hi_c - lo_c), -1, np.int8)
+        grid[-lo_r:rows - lo_r, -lo_c:cols - lo_c] = self.occupancy
+        grid[r0 - lo_r:r0 - lo_r + prow, c0 - lo_c:c0 - lo_c + pcol] = patch.occupancy
+        # where the grid grows, its edge is the patch's: origins copied, never recomputed
+        origin = (patch.origin_xy[0] if c0 < 0 else self.origin_xy[0],
+                  patch.origin_xy[1] if r0 < 0 else self.origin_xy[1])
+        return OccupancyGrid(patch.stamp_ns, origin, res, grid)
+
 
 def _vec2(size: float) -> Any:
     from foxglove_schemas_protobuf.Vector2_pb2 import Vector2

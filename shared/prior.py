@@ -22,13 +22,12 @@ from pathlib import Path
 
 import numpy as np
 
-from vmnav.shared import topics
+from vmnav.shared import occupancy_feed, topics
 from vmnav.shared.analysis import recorded_config
 from vmnav.shared.errors import RecordingError
 from vmnav.shared.messages import KeyframeScan, OccupancyGrid, PoseGraph
 from vmnav.shared.recording import iter_envelopes
 
-_WANTED = (topics.SLAM_GRAPH, topics.SLAM_SCAN, topics.SLAM_OCCUPANCY)
 COMPACT_VERSION = 1
 
 
@@ -76,11 +75,16 @@ Payloads = tuple[bytes, list[bytes], bytes, str]
 def _read_recording(path: Path) -> Payloads:
     last: dict[str, bytes] = {}
     scans: list[bytes] = []
+    occupancy = None
     for env in iter_envelopes(path):
         if env.topic == topics.SLAM_SCAN:
             scans.append(env.payload)
-        elif env.topic in _WANTED:
+        elif env.topic == topics.SLAM_GRAPH:
             last[env.topic] = env.payload
+        elif env.topic in occupancy_feed.TOPICS:
+            occupancy = occupancy_feed.follow(occupancy, env)
+    if occupancy is not None:
+        last[topics.SLAM_OCCUPANCY] = occupancy.encode()
     missing = [t for t in (topics.SLAM_GRAPH, topics.SLAM_OCCUPANCY) if t not in last]
     if missing:
         raise RecordingError(

@@ -25,6 +25,7 @@ SLAM_POSE = "slam/pose"
 SLAM_GRAPH = "slam/graph"
 SLAM_SCAN = "slam/scan"
 SLAM_OCCUPANCY = "slam/occupancy"
+SLAM_OCCUPANCY_PATCH = "slam/occupancy_patch"  # the cells changed since (shared/occupancy_feed.py)
 VIRTUAL_MAP = "map/virtual"
 GOAL = "mission/goal"
 CANDIDATES = "planner/candidates"
@@ -54,6 +55,7 @@ _TYPES: dict[str, type] = {
     SLAM_GRAPH: m.PoseGraph,
     SLAM_SCAN: m.KeyframeScan,
     SLAM_OCCUPANCY: m.OccupancyGrid,
+    SLAM_OCCUPANCY_PATCH: m.OccupancyGrid,
     VIRTUAL_MAP: m.VirtualMap,
     GOAL: m.Goal,
     CANDIDATES: m.Candidates,

@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 
 from vmnav.services.slam.backend import X, rebuild
-from vmnav.shared import topics
+from vmnav.shared import occupancy_feed, topics
 from vmnav.shared.analysis import slam_report
 from vmnav.shared.config import load_config
 from vmnav.shared.messages import OccupancyGrid, PoseGraph
@@ -52,7 +52,10 @@ def test_exploration_publishes_pose_graph_scans_and_map(runs):
     path = runs / "zenoh.mcap"
     counts = {c.topic: c.count for c in inspect(path).channels}
     assert counts["slam/pose"] >= 890  # every tick once the first keyframe exists
-    assert counts["slam/graph"] == counts["slam/scan"] == counts["slam/occupancy"] > 15
+    assert counts["slam/graph"] == counts["slam/scan"] > 15
+    # the map once per keyframe: the whole grid every 20th (and when most of it changed)
+    assert counts["slam/occupancy"] + counts["slam/occupancy_patch"] == counts["slam/graph"]
+    assert counts["slam/occupancy"] >= 2
     last = {}
     for env in iter_envelopes(path):
         last[env.topic] = env
@@ -60,11 +63,43 @@ def test_exploration_publishes_pose_graph_scans_and_map(runs):
     assert len(graph_msg.keys) == counts["slam/graph"]
     g, values = rebuild(graph_msg)
     assert g.size() == len(graph_msg.factors) and values.size() == len(graph_msg.keys)
-    grid: OccupancyGrid = last["slam/occupancy"].decode()
+    grid: OccupancyGrid = occupancy_feed.last(iter_envelopes(path))
     assert (grid.occupancy >= 50).sum() > 20 and (grid.occupancy == -1).any()
     report = slam_report(path)
     assert report.keyframes == len(graph_msg.keys)
     assert report.slam_rmse_m < 5.0 and np.isfinite(report.mean_nees)
+
+
+def test_patched_occupancy_is_the_whole_grid_at_every_keyframe_in_a_fraction_of_the_bytes(
+        runs, tmp_path):
+    # the same exploration with the whole grid at every keyframe: every consumer's map (the
+    # patches followed) is the same at every keyframe, and so is everything else SLAM says
+    explore(tmp_path / "whole.mcap", "inproc", occupancy_whole_every=1)
+
+    def maps(path):
+        held, out, size = None, [], 0
+        for env in iter_envelopes(path):
+            if env.topic in occupancy_feed.TOPICS:
+                held = occupancy_feed.follow(held, env)
+                out.append(held)
+                size += len(env.payload)
+        return out, size
+
+    (patched, patched_bytes), (whole, whole_bytes) = maps(runs / "inproc.mcap"), maps(
+        tmp_path / "whole.mcap")
+    assert len(patched) == len(whole) > 15
+    for a, b in zip(patched, whole, strict=True):
+        assert a.stamp_ns == b.stamp_ns and a.origin_xy == b.origin_xy
+        np.testing.assert_array_equal(a.occupancy, b.occupancy)
+    # the pool is small: a keyframe's window (the sonar's 30 m fan) is half its map or more,
+    # and the first dozen messages are whole (0.48 measured; a marina goal-1 mission: 0.08)
+    assert patched_bytes < 0.6 * whole_bytes, (patched_bytes, whole_bytes)
+
+    def said(path, wanted=(topics.SLAM_POSE, topics.SLAM_GRAPH, topics.SLAM_SCAN)):
+        return [(e.topic, e.stamp_ns, e.payload) for e in iter_envelopes(path)
+                if e.topic in wanted]
+
+    assert said(runs / "inproc.mcap") == said(tmp_path / "whole.mcap")
 
 
 def test_published_marginals_are_those_of_the_published_graph(tmp_path):

@@ -261,3 +261,31 @@ def test_invalid_zenoh_endpoints_say_why(endpoint, why):
 
     with pytest.raises(ConfigError, match=why):
         check_endpoint(endpoint)
+
+
+def test_the_live_view_shows_the_whole_occupancy_grid_at_every_keyframe():
+    # SLAM sends the whole grid every 20th keyframe and patches between: the live server
+    # applies the patches and sends the whole grid on /slam/occupancy each time
+    import numpy as np
+    from foxglove_schemas_protobuf.Grid_pb2 import Grid
+
+    from vmnav.shared import topics
+    from vmnav.shared.bus import Envelope
+    from vmnav.shared.live import LiveServer
+    from vmnav.shared.messages import OccupancyGrid
+
+    whole = OccupancyGrid(1, (0.0, 0.0), 0.2, np.full((3, 4), 10, np.int8))
+    patch = OccupancyGrid(2, (0.6, 0.4), 0.2, np.array([[90, 80]], np.int8))  # row 2, cols 3-4
+    server = LiveServer("127.0.0.1", _free_port(), None)
+    try:
+        server.publish([Envelope.wrap(topics.SLAM_OCCUPANCY, 1, whole)])
+        server.publish([Envelope.wrap(topics.SLAM_OCCUPANCY_PATCH, 2, patch)])
+        data, stamp = server._last[topics.SLAM_OCCUPANCY]
+    finally:
+        server.stop()
+    shown = OccupancyGrid.from_proto(Grid.FromString(data))
+    assert stamp == 2 and shown.origin_xy == (0.0, 0.0)
+    expected = np.full((3, 5), -1, np.int8)
+    expected[:, :4] = 10
+    expected[2, 3:5] = (90, 80)
+    np.testing.assert_array_equal(shown.occupancy, expected)

@@ -40,6 +40,7 @@ def sample_messages() -> dict[str, object]:
                                          np.array([[1, 2], [3, 4.5]], np.float32),
                                          np.array([200, 180], np.float32)),
         topics.SLAM_OCCUPANCY: m.OccupancyGrid(5, (-10.0, -20.0), 0.2, grid),
+        topics.SLAM_OCCUPANCY_PATCH: m.OccupancyGrid(6, (-9.8, -20.0), 0.2, grid[:, 1:]),
         topics.VIRTUAL_MAP: m.VirtualMap(5, (-10.0, -20.0), 2.0, np.full((2, 3), 9.0),
                                          np.full((2, 3), 0.5), np.full((2, 3), 4.0)),
         topics.GOAL: m.Goal(x_m=100.0, y_m=50.0, tolerance_m=3.0),

@@ -281,3 +281,52 @@ def test_a_submap_votes_once_per_cell_and_a_hit_outweighs_free():
     occ.move({0: (29.0, 3.0, 0.9)}, 0.1, 0.01)
     occ.move({0: pose}, 0.1, 0.01)  # and back: every vote taken back exactly once
     np.testing.assert_allclose(occ.log_odds, expected, atol=1e-5)
+
+
+@pytest.mark.parametrize("base", [False, True], ids=["exploration", "on-a-prior"])
+def test_patches_add_up_to_the_whole_grid_at_every_keyframe(base):
+    """What SLAM publishes per keyframe (`update`: a whole grid or the window of changed cells),
+    patched together as every consumer does, is the whole observed grid `message` gives, cell
+    for cell and origin for origin: while the map grows in every direction, submaps move, and
+    nothing changes."""
+    from vmnav.services.slam.occupancy import DeformableOccupancy
+    from vmnav.shared.messages import OccupancyGrid
+
+    rng = np.random.default_rng(11)
+    occ = DeformableOccupancy((-20.0, -20.0, 80.0, 60.0), 0.2, 0.85, 0.4, 5.0)
+    if base:  # a prior's map under the submaps, as a mission has
+        prior = np.full((60, 90), -1, np.int8)
+        prior[10:50, 5:80] = rng.integers(0, 101, (40, 75))
+        occ.set_base(OccupancyGrid(0, (10.0, 5.0), 0.2, prior))
+    held, kinds, poses = None, [], {}
+    # a spiral outwards, so that the observed part grows left, right, down and up
+    for k in range(24):
+        a = 0.9 * k
+        poses[k] = (30 + 1.5 * k * math.cos(a), 20 + 1.2 * k * math.sin(a), a)
+        if k in (4, 17):  # a loop closure moves the earlier keyframes
+            poses = {j: (x + 0.4, y - 0.3, t + 0.01) for j, (x, y, t) in poses.items()}
+        occ.move({j: p for j, p in poses.items() if j in occ.placed}, 0.1, math.radians(0.5))
+        if k != 13:  # keyframe 13 sees nothing new: an empty patch
+            occ.add(k, poses[k], rng.uniform(0, 12, (400, 2)), rng.uniform(0, 12, (40, 2)))
+        whole, grid = occ.update(1000 + k, whole_every=7)
+        kinds.append(whole)
+        held = grid if whole else held.patched(grid)
+        expect = occ.message(1000 + k)
+        assert held.stamp_ns == expect.stamp_ns
+        assert held.origin_xy == expect.origin_xy, k
+        np.testing.assert_array_equal(held.occupancy, expect.occupancy)
+        if not whole:
+            assert grid.occupancy.size < expect.occupancy.size / 2
+        if k == 13:
+            assert not whole and grid.occupancy.size == 0
+    # the first is whole, then one at least every 7th (also when a loop moved most of the map)
+    runs = "".join("W" if w else "p" for w in kinds).split("W")
+    assert kinds[0] and max(map(len, runs)) == 6 and sum(kinds) < len(kinds) / 2
+
+
+def test_a_patch_on_another_lattice_is_refused():
+    from vmnav.shared.messages import MessageError, OccupancyGrid
+
+    grid = OccupancyGrid(0, (0.0, 0.0), 0.2, np.zeros((4, 4), np.int8))
+    with pytest.raises(MessageError, match="0.5 m cells"):
+        grid.patched(OccupancyGrid(1, (0.0, 0.0), 0.5, np.zeros((2, 2), np.int8)))

@@ -1,7 +1,7 @@
 """The planner service: receding-horizon planning under uncertainty (paper Sec. IV-B, IV-C).
 
-inputs:  slam/pose, slam/occupancy, map/virtual, mission/goal, and what the strategy requires
-         besides (`em`: slam/graph)
+inputs:  slam/pose, slam/occupancy and its patches, map/virtual, mission/goal, and what the
+         strategy requires besides (`em`: slam/graph)
 outputs: planner/candidates, planner/path (per replan), planner/timing
 
 Once it holds a goal, a pose, an occupancy map and what its strategy requires (`vm`: the
@@ -42,7 +42,7 @@ from vmnav.services.planner.failures import (
 from vmnav.services.planner.roadmap import ClearanceMap, Roadmap, build_prm, polyline_samples
 from vmnav.services.planner.strategies import Beliefs, Strategy, choose
 from vmnav.services.planner.utility import CostMap
-from vmnav.shared import topics
+from vmnav.shared import occupancy_feed, topics
 from vmnav.shared.bus import Envelope
 from vmnav.shared.config import PlannerConfig
 from vmnav.shared.messages import (
@@ -115,7 +115,7 @@ def occupied_points(clearance: ClearanceMap, cell_m: float) -> np.ndarray:
     return (cells + 0.5) * cell_m
 
 
-BASE_INPUTS = (topics.SLAM_POSE, topics.SLAM_OCCUPANCY, topics.VIRTUAL_MAP, topics.GOAL)
+BASE_INPUTS = (topics.SLAM_POSE, *occupancy_feed.TOPICS, topics.VIRTUAL_MAP, topics.GOAL)
 
 
 class Planner:
@@ -152,8 +152,9 @@ class Planner:
         for env in inbox:
             if env.topic == topics.SLAM_POSE:
                 self.pose = env.decode()
-            elif env.topic == topics.SLAM_OCCUPANCY:
-                self.occupancy, self._fresh_map = env.decode(), True
+            elif env.topic in occupancy_feed.TOPICS:
+                self.occupancy = occupancy_feed.follow(self.occupancy, env)
+                self._fresh_map = True
             elif env.topic == topics.VIRTUAL_MAP:
                 self.costmap = CostMap(env.decode())
             elif env.topic == topics.GOAL:

@@ -1,7 +1,9 @@
 """The sonar SLAM service. It consumes only sensor topics, never `sim/truth`.
 
 inputs:  sensors/dvl, sensors/imu, sensors/sonar
-outputs: slam/pose (every tick), and per keyframe slam/graph, slam/scan, slam/occupancy,
+outputs: slam/pose (every tick), and per keyframe slam/graph, slam/scan, the occupancy map
+         (the whole grid on slam/occupancy every `occupancy_whole_every` keyframes, the cells
+         changed since on slam/occupancy_patch in between: shared/occupancy_feed.py),
          slam/timing (wall time of the keyframe update, of the map update, of each stage
          of loop verification run in a tick between keyframes, and of each tick's share of
          the marginals recomputed after a loop closure)
@@ -91,7 +93,7 @@ class Slam:
         self.name, self.cfg, self.dr, self.occupancy = name, cfg, dr, occupancy
         self.loops = loops
         self.outputs = (topics.SLAM_POSE, topics.SLAM_GRAPH, topics.SLAM_SCAN,
-                        topics.SLAM_OCCUPANCY, topics.timing(name))
+                        topics.SLAM_OCCUPANCY, topics.SLAM_OCCUPANCY_PATCH, topics.timing(name))
         self.backend = Backend()
         self.keyframes: list[Keyframe] = []
         self.pending = Pending()
@@ -325,7 +327,9 @@ class Slam:
         out.append(Envelope.wrap(topics.SLAM_GRAPH, stamp, graph))
         out.append(Envelope.wrap(topics.SLAM_SCAN, stamp, KeyframeScan(
             stamp, kf.key, poses[kf.key], kf.points.astype(np.float32))))
-        out.append(Envelope.wrap(topics.SLAM_OCCUPANCY, stamp, self.occupancy.message(stamp)))
+        whole, grid = self.occupancy.update(stamp, self.cfg.occupancy_whole_every)
+        out.append(Envelope.wrap(topics.SLAM_OCCUPANCY if whole else topics.SLAM_OCCUPANCY_PATCH,
+                                 stamp, grid))
 
     def _pose_estimate(self) -> PoseEstimate | None:
         if len(self.keyframes) == self.first_key:

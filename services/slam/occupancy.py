@@ -69,6 +69,9 @@ class DeformableOccupancy:
         # deform (the prior's keyframes carry no submaps of their own)
         self.base_log_odds = np.zeros(self.shape, np.float32)
         self.base_seen = np.zeros(self.shape, bool)
+        # what the messages so far add up to (percent, -1 unseen), and messages since a whole one
+        self._published = np.full(self.shape, -1, np.int8)
+        self._since_whole: int | None = None
 
     def set_base(self, grid: OccupancyGrid) -> None:
         """Lay a recorded occupancy grid (percent, -1 unknown) under the submaps."""
@@ -149,13 +152,59 @@ class DeformableOccupancy:
 
     def message(self, stamp_ns: int) -> OccupancyGrid:
         """The observed part of the grid, as occupancy percent (-1: never observed)."""
+        window = self._observed()
+        if window is None:
+            return self._grid(stamp_ns, 0, 0, np.zeros((0, 0), np.int8))
+        r0, c0, percent = window
+        return self._grid(stamp_ns, r0, c0, percent)
+
+    def update(self, stamp_ns: int, whole_every: int) -> tuple[bool, OccupancyGrid]:
+        """What to publish at a keyframe: (True, `message`) at the first keyframe, every
+        `whole_every`-th one, and when the changed cells span half the observed grid or more;
+        else (False, the smallest window holding every cell changed since the last
+        publication, empty when none did). Patching the previous messages with it gives
+        `message` exactly (`OccupancyGrid.patched`): the observed part only grows, so a
+        newly seen cell is a changed one."""
+        window = self._observed()
+        empty = np.zeros((0, 0), np.int8)
+        if window is None:
+            whole = self._since_whole is None
+            self._since_whole = 0 if whole else self._since_whole + 1
+            return whole, self._grid(stamp_ns, 0, 0, empty)
+        r0, c0, percent = window
+        rows, cols = slice(r0, r0 + percent.shape[0]), slice(c0, c0 + percent.shape[1])
+        changed = percent != self._published[rows, cols]
+        self._published[rows, cols] = percent
+        due = self._since_whole is None or self._since_whole + 1 >= whole_every
+        ch_rows, ch_cols = np.nonzero(changed.any(axis=1))[0], np.nonzero(changed.any(axis=0))[0]
+        if not due and len(ch_rows) == 0:
+            self._since_whole += 1
+            return False, self._grid(stamp_ns, 0, 0, empty)
+        if not due:
+            a, b = int(ch_rows[0]), int(ch_rows[-1]) + 1
+            c, d = int(ch_cols[0]), int(ch_cols[-1]) + 1
+            if 2 * (b - a) * (d - c) < percent.size:
+                self._since_whole += 1
+                return False, self._grid(stamp_ns, r0 + a, c0 + c, percent[a:b, c:d].copy())
+        self._since_whole = 0
+        return True, self._grid(stamp_ns, r0, c0, percent)
+
+    def _observed(self) -> tuple[int, int, np.ndarray] | None:
+        """The bounding window of the observed cells: its first row and column and its cells
+        as occupancy percent (-1: never observed); None before anything was observed."""
         rows = np.nonzero(self.seen.any(axis=1))[0]
         cols = np.nonzero(self.seen.any(axis=0))[0]
         if len(rows) == 0:
-            return OccupancyGrid(stamp_ns, tuple(self.origin), self.res, np.zeros((0, 0), np.int8))
-        r0, r1, c0, c1 = rows[0], rows[-1] + 1, cols[0], cols[-1] + 1
+            return None
+        r0, r1, c0, c1 = int(rows[0]), int(rows[-1]) + 1, int(cols[0]), int(cols[-1]) + 1
         lo = np.clip(self.log_odds[r0:r1, c0:c1], -self.clamp, self.clamp)
         percent = np.rint(100.0 / (1.0 + np.exp(-lo))).astype(np.int8)
         percent[~self.seen[r0:r1, c0:c1]] = -1
+        return r0, c0, percent
+
+    def _grid(self, stamp_ns: int, r0: int, c0: int, cells: np.ndarray) -> OccupancyGrid:
+        """`cells` as a message, its first cell at row `r0`, column `c0` of the whole grid."""
+        if cells.size == 0:
+            return OccupancyGrid(stamp_ns, tuple(self.origin), self.res, cells)
         origin = (float(self.origin[0] + c0 * self.res), float(self.origin[1] + r0 * self.res))
-        return OccupancyGrid(stamp_ns, origin, self.res, percent)
+        return OccupancyGrid(stamp_ns, origin, self.res, cells)

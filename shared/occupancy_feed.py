@@ -1,0 +1,37 @@
+"""The occupancy map as SLAM publishes it: a whole grid now and then, patches in between.
+
+At a keyframe SLAM publishes either the whole observed grid on `slam/occupancy` or, on
+`slam/occupancy_patch`, the window of cells that changed since its previous message (empty when
+none did). Every consumer follows both and holds the same grid a whole message would give
+(`OccupancyGrid.patched`); recordings older than the patches carry whole grids only and read the
+same way. docs/DESIGN.md, "Topics and messages".
+"""
+
+from __future__ import annotations
+
+from collections.abc import Iterable
+
+from vmnav.shared import topics
+from vmnav.shared.bus import Envelope
+from vmnav.shared.messages import OccupancyGrid
+
+TOPICS = (topics.SLAM_OCCUPANCY, topics.SLAM_OCCUPANCY_PATCH)
+
+
+def follow(current: OccupancyGrid | None, env: Envelope) -> OccupancyGrid | None:
+    """The grid after `env` (a message of one of `TOPICS`). A patch with no grid before it (a
+    recording that starts late) leaves nothing to patch: the grid stays unknown until the next
+    whole one."""
+    grid: OccupancyGrid = env.decode()
+    if env.topic == topics.SLAM_OCCUPANCY:
+        return grid
+    return None if current is None else current.patched(grid)
+
+
+def last(envelopes: Iterable[Envelope]) -> OccupancyGrid | None:
+    """The grid after the last occupancy message of `envelopes` (other topics are skipped)."""
+    grid = None
+    for env in envelopes:
+        if env.topic in TOPICS:
+            grid = follow(grid, env)
+    return grid
