@@ -114,6 +114,40 @@ def test_the_one_point_check_agrees_with_the_array_check_everywhere():
     assert [c.state_free(p) for p in xy.tolist()] == c.free(xy).tolist()
 
 
+def test_an_updated_clearance_map_is_the_map_built_afresh():
+    # the planner redoes the distance transform only near the cells whose obstacle state
+    # changed: after every change (walls appear, move, vanish, one at the grid's edge, none at
+    # all, nothing changed) the map is the fresh one cell for cell, at every clearance
+    rng = np.random.default_rng(8)
+    occ = np.where(rng.random((120, 200)) < 0.002, 100, 0).astype(np.int8)
+    occ[:, 150:] = -1
+    reach = 8.5
+
+    def grid(cells):
+        return OccupancyGrid(0, (-3.0, 2.0), 0.5, cells.copy())
+
+    held = ClearanceMap(grid(occ), 85, 3.0, (-3, 2, 97, 62), reach)
+    changes = [(10, 30, 40, 44, 100), (50, 52, 0, 200, 100), (10, 30, 40, 44, 0),
+               (0, 3, 195, 200, 90), (60, 61, 120, 121, 50), (0, 120, 0, 200, 0),
+               (70, 75, 20, 30, 100), (70, 75, 20, 30, 100)]
+    for r0, r1, c0, c1, value in changes:
+        occ[r0:r1, c0:c1] = value
+        held = held.updated(grid(occ))
+        fresh = ClearanceMap(grid(occ), 85, 3.0, (-3, 2, 97, 62), reach)
+        if fresh.distance is None:
+            assert held.distance is None
+        else:
+            np.testing.assert_array_equal(held.distance, fresh.distance)
+        for clearance in (3.0, 5.25, 8.0):
+            np.testing.assert_array_equal(held.widened(clearance).blocked,
+                                          fresh.widened(clearance).blocked)
+    # kept only up to reach: the same blocked cells as a map with every distance
+    whole = ClearanceMap(grid(occ), 85, 3.0, (-3, 2, 97, 62))
+    np.testing.assert_array_equal(whole.widened(8.0).blocked, held.widened(8.0).blocked)
+    with pytest.raises(ValueError, match="beyond"):
+        held.widened(8.3)
+
+
 @pytest.fixture(scope="module")
 def prm():
     c = ClearanceMap(grid_with([WALL]), 85, 3.0, (0, 0, 100, 60))

@@ -189,8 +189,13 @@ class Planner:
         self._fresh_map = False
         cfg = self.cfg
         assert self.occupancy is not None and self.goal is not None
-        self.base = ClearanceMap(self.occupancy, cfg.occupied_percent, cfg.clearance_m,
-                                 self.bounds)
+        if self.base is None:
+            # distances kept up to the widest clearance a replan may try (clearance_levels)
+            reach = max(cfg.clearance_max_m, cfg.clearance_m) + self.occupancy.resolution_m
+            self.base = ClearanceMap(self.occupancy, cfg.occupied_percent, cfg.clearance_m,
+                                     self.bounds, reach)
+        else:
+            self.base = self.base.updated(self.occupancy)
         level = self.clearance.clearance_m if self.clearance is not None else cfg.clearance_m
         self.clearance = self.base.widened(level)
         if self.roadmap is None:

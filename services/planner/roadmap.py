@@ -28,34 +28,88 @@ from vmnav.shared.messages import OccupancyGrid
 
 class ClearanceMap:
     """Where the vehicle may be: inside the bounds, farther than the clearance from every cell of
-    the occupancy grid that is likely occupied. Cells never observed count as free."""
+    the occupancy grid that is likely occupied. Cells never observed count as free.
+
+    With `reach_m`, the distance to the nearest obstacle is kept only up to it (farther cells
+    hold `reach_m`), which is all a clearance up to `reach_m` minus half a cell's diagonal
+    needs, and what lets `updated` redo the distance transform only near what changed."""
 
     def __init__(self, occupancy: OccupancyGrid, occupied_percent: int, clearance_m: float,
-                 bounds_m: tuple[float, float, float, float],
+                 bounds_m: tuple[float, float, float, float], reach_m: float | None = None,
                  _distance: tuple[np.ndarray, np.ndarray | None] | None = None) -> None:
         self.bounds = bounds_m
         self.origin = np.asarray(occupancy.origin_xy, dtype=float)
         self.res = float(occupancy.resolution_m)
+        self.reach_m = reach_m
         if _distance is None:
             obstacle = np.asarray(occupancy.occupancy) >= occupied_percent
-            _distance = (obstacle, ndimage.distance_transform_edt(~obstacle) * self.res
-                         if obstacle.any() else None)
+            _distance = (obstacle, self._distance(obstacle) if obstacle.any() else None)
         self.obstacle, self.distance = _distance
         self.shape = self.obstacle.shape
         self.clearance_m = float(clearance_m)
+        # a cell is blocked when any part of it may lie within the clearance
+        threshold = clearance_m + self.res * math.sqrt(0.5)
+        if reach_m is not None and threshold >= reach_m:
+            raise ValueError(f"a clearance of {clearance_m} m needs distances kept beyond "
+                             f"{threshold:.2f} m, not to {reach_m} m")
         if self.distance is not None:
-            # a cell is blocked when any part of it may lie within the clearance
-            self.blocked = self.distance <= clearance_m + self.res * math.sqrt(0.5)
+            self.blocked = self.distance <= threshold
         else:
             self.blocked = np.zeros_like(self.obstacle)
         self._occupancy, self._occupied_percent = occupancy, occupied_percent
+
+    def _distance(self, obstacle: np.ndarray) -> np.ndarray:
+        """Metres from each cell's centre to the nearest obstacle cell's (at most reach_m)."""
+        d = ndimage.distance_transform_edt(~obstacle) * self.res
+        return d if self.reach_m is None else np.minimum(d, self.reach_m)
 
     def widened(self, clearance_m: float) -> ClearanceMap:
         """The same map with another clearance (the distance transform is shared)."""
         if clearance_m == self.clearance_m:
             return self
         return ClearanceMap(self._occupancy, self._occupied_percent, clearance_m, self.bounds,
-                            _distance=(self.obstacle, self.distance))
+                            self.reach_m, _distance=(self.obstacle, self.distance))
+
+    def updated(self, occupancy: OccupancyGrid) -> ClearanceMap:
+        """This map for a later `occupancy`, the same in every cell as a map built afresh.
+
+        On the same lattice and extent with a `reach_m`, the distance transform is redone
+        only within reach_m of the cells whose obstacle state changed (read from a crop twice
+        that wide): beyond them no distance up to reach_m can change, and within them the
+        nearest obstacle, when it is within reach_m, lies in the crop. A mission's map changes
+        by one keyframe's window at a time, where the transform of the whole grid took a third
+        of an in-process mission's time."""
+        occ = np.asarray(occupancy.occupancy)
+        if (self.reach_m is None or self.distance is None or occ.shape != self.shape
+                or tuple(occupancy.origin_xy) != tuple(self.origin)
+                or occupancy.resolution_m != self.res):
+            return ClearanceMap(occupancy, self._occupied_percent, self.clearance_m,
+                                self.bounds, self.reach_m)
+        obstacle = occ >= self._occupied_percent
+        changed = obstacle != self.obstacle
+        rows, cols = np.nonzero(changed.any(axis=1))[0], np.nonzero(changed.any(axis=0))[0]
+        if len(rows) == 0:
+            return ClearanceMap(occupancy, self._occupied_percent, self.clearance_m,
+                                self.bounds, self.reach_m, _distance=(obstacle, self.distance))
+        if not obstacle.any():
+            return ClearanceMap(occupancy, self._occupied_percent, self.clearance_m,
+                                self.bounds, self.reach_m)
+        pad = math.ceil(self.reach_m / self.res) + 1
+        n_rows, n_cols = self.shape
+
+        def span(lo: int, hi: int, n: int, by: int) -> slice:
+            return slice(max(lo - by, 0), min(hi + by, n))
+
+        near = (span(rows[0], rows[-1] + 1, n_rows, pad), span(cols[0], cols[-1] + 1, n_cols, pad))
+        crop = (span(near[0].start, near[0].stop, n_rows, pad),
+                span(near[1].start, near[1].stop, n_cols, pad))
+        part = obstacle[crop]
+        d = self._distance(part) if part.any() else np.full(part.shape, self.reach_m)
+        distance = self.distance.copy()
+        distance[near] = d[near[0].start - crop[0].start: near[0].stop - crop[0].start,
+                           near[1].start - crop[1].start: near[1].stop - crop[1].start]
+        return ClearanceMap(occupancy, self._occupied_percent, self.clearance_m, self.bounds,
+                            self.reach_m, _distance=(obstacle, distance))
 
     def cells(self, xy: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """(flat cell index or -1 outside the grid, inside-the-bounds mask) of points (N, 2)."""
