@@ -25,6 +25,8 @@ from vmnav.services.planner.astar import Graph
 from vmnav.shared.geometry import arc_lengths
 from vmnav.shared.messages import OccupancyGrid
 
+Cells = tuple[np.ndarray, np.ndarray]  # (flat cell index or -1, inside-the-bounds mask)
+
 
 class ClearanceMap:
     """Where the vehicle may be: inside the bounds, farther than the clearance from every cell of
@@ -122,9 +124,16 @@ class ClearanceMap:
         in_bounds = (xy[:, 0] >= x0) & (xy[:, 0] <= x1) & (xy[:, 1] >= y0) & (xy[:, 1] <= y1)
         return flat, in_bounds
 
-    def free(self, xy: np.ndarray, clearance: bool = True) -> np.ndarray:
-        """Per point: inside the bounds and clear of obstacles (by the clearance, or at all)."""
-        flat, in_bounds = self.cells(xy)
+    @property
+    def lattice(self) -> tuple[float, float, float, int, int]:
+        """What `cells` depends on: the grid's origin, cell size and shape."""
+        return (float(self.origin[0]), float(self.origin[1]), self.res, *self.shape)
+
+    def free(self, xy: np.ndarray, clearance: bool = True,
+             cells: Cells | None = None) -> np.ndarray:
+        """Per point: inside the bounds and clear of obstacles (by the clearance, or at all).
+        `cells`: what `cells(xy)` gave on a map of the same `lattice` and bounds."""
+        flat, in_bounds = self.cells(xy) if cells is None else cells
         grid = (self.blocked if clearance else self.obstacle).reshape(-1)
         hit = np.zeros(len(flat), dtype=bool)
         hit[flat >= 0] = grid[flat[flat >= 0]]
@@ -266,6 +275,8 @@ class Roadmap:
         self.map: ClearanceMap | None = None
         self._graph: Graph | None = None
         self._components: np.ndarray | None = None
+        # the grid cells of the check points and the nodes, for maps of one lattice and bounds
+        self._cells: tuple[Any, Cells, Cells] | None = None
 
     @property
     def graph(self) -> Graph:
@@ -282,10 +293,13 @@ class Roadmap:
     def update(self, clearance: ClearanceMap) -> int:
         """Check every edge against a new map; return how many edges changed validity."""
         self.map = clearance
-        ok = clearance.free(self._points)
+        where = (clearance.lattice, clearance.bounds)
+        if self._cells is None or self._cells[0] != where:
+            self._cells = (where, clearance.cells(self._points), clearance.cells(self.xy))
+        ok = clearance.free(self._points, cells=self._cells[1])
         blocked = np.bincount(self._edge_of[~ok], minlength=len(self.edges)) > 0
         valid = ~blocked
-        self.node_valid = clearance.free(self.xy)
+        self.node_valid = clearance.free(self.xy, cells=self._cells[2])
         changed = int((valid != self.valid).sum())
         if changed or self._graph is None:
             self.valid = valid
