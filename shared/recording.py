@@ -10,6 +10,7 @@ from __future__ import annotations
 import hashlib
 import json
 import os
+import struct
 from collections.abc import Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -320,7 +321,19 @@ def inspect(path: Path, allow_truncated: bool = False) -> RecordingInfo:
 
 
 def read_metadata(path: Path) -> dict[str, dict[str, str]]:
+    """Every metadata record of the file: through the summary's index when the file has one
+    (a finished recording: a few seeks), else by reading the whole file."""
     _check_file(path)
+    from mcap.reader import SeekingReader
+
+    try:
+        with open(path, "rb") as f:
+            reader = SeekingReader(f, validate_crcs=True)
+            summary = reader.get_summary()
+            if summary is not None and summary.metadata_indexes:
+                return {m.name: dict(m.metadata) for m in reader.iter_metadata()}
+    except (McapError, EOFError, ValueError, OSError, struct.error):
+        pass  # cut short or damaged: the records themselves say what they can
     return {r.name: dict(r.metadata) for r in _records(path) if isinstance(r, Metadata)}
 
 
