@@ -53,6 +53,8 @@ _ELLIPSE = Color(r=0.2, g=0.5, b=1.0, a=0.8)
 
 
 def _pts(xy: Iterable[Sequence[float]]) -> list[Point3]:
+    if isinstance(xy, np.ndarray):
+        xy = xy.tolist()  # Python floats at once, not one numpy scalar at a time
     return [Point3(x=float(p[0]), y=float(p[1]), z=0.0) for p in xy]
 
 
@@ -72,11 +74,16 @@ def _text(entity: SceneEntity, x: float, y: float, text: str, color: Color) -> N
 
 def ellipse_xy(x: float, y: float, cov_xy: np.ndarray, n: int = ELLIPSE_POINTS) -> np.ndarray:
     """The 95 % confidence ellipse of a 2x2 position covariance, as n points."""
-    vals, vecs = np.linalg.eigh(np.asarray(cov_xy, dtype=float).reshape(2, 2))
-    axes = np.sqrt(np.maximum(vals, 0.0) * CHI2_2DOF_95)
+    return ellipses_xy(np.array([[x, y]]), np.asarray(cov_xy, dtype=float).reshape(1, 2, 2), n)[0]
+
+
+def ellipses_xy(xy: np.ndarray, covs: np.ndarray, n: int = ELLIPSE_POINTS) -> np.ndarray:
+    """`ellipse_xy` of many: centres (N, 2), covariances (N, 2, 2); (N, n, 2) points."""
+    vals, vecs = np.linalg.eigh(covs)
+    axes = np.sqrt(np.maximum(vals, 0.0) * CHI2_2DOF_95)  # (N, 2)
     a = np.linspace(0.0, 2 * math.pi, n, endpoint=False)
-    unit = np.stack([np.cos(a) * axes[0], np.sin(a) * axes[1]])
-    return (vecs @ unit).T + (x, y)
+    unit = np.stack([np.cos(a)[None, :] * axes[:, :1], np.sin(a)[None, :] * axes[:, 1:]], axis=1)
+    return np.matmul(vecs, unit).transpose(0, 2, 1) + xy[:, None, :]
 
 
 class Viz:
@@ -218,10 +225,11 @@ class Viz:
         _set_stamp(poses, env.stamp_ns)
         changed = False
         lines = []
-        for key, pose, cov in zip(g.keys, g.poses, g.covariances, strict=True):
+        if g.keys:
+            covs = np.asarray(g.covariances, dtype=float).reshape(-1, 3, 3)[:, :2, :2]
+            every = np.round(ellipses_xy(np.asarray(g.poses, dtype=float)[:, :2], covs), 2)
+        for key, pose, xy in zip(g.keys, g.poses, every if g.keys else (), strict=True):
             _pose_xy_yaw(poses.poses.add(), *pose)
-            c = np.asarray(cov, dtype=float).reshape(3, 3)[:2, :2]
-            xy = np.round(ellipse_xy(pose[0], pose[1], c), 2)
             changed |= self._ellipses.get(key) != xy.tobytes()
             self._ellipses[key] = xy.tobytes()
             lines.append(xy)
