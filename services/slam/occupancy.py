@@ -20,8 +20,10 @@ from vmnav.shared.messages import OccupancyGrid
 @numba.njit(cache=True, nogil=True)
 def _place_kernel(log_odds: np.ndarray, seen: np.ndarray, mark: np.ndarray, rows: int, cols: int,
                   pose: np.ndarray, origin: np.ndarray, res: float, free: np.ndarray,
-                  hits: np.ndarray, hit: float, miss: float, sign: float) -> None:
+                  hits: np.ndarray, hit: float, miss: float, sign: float
+                  ) -> tuple[int, int, int, int]:
     """Add one submap's votes to the flat grid: each cell it covers once, hit over free.
+    Returns the rows and columns it touched, [r0, r1) x [c0, c1) (empty: r0 >= r1).
 
     `mark` is a zeroed int8 scratch grid, left zeroed. One pass over the points in compiled
     code: a loop closure moves hundreds of submaps of ~20k points each, and the same steps in
@@ -31,6 +33,7 @@ def _place_kernel(log_odds: np.ndarray, seen: np.ndarray, mark: np.ndarray, rows
     votes = (np.float32(sign * hit), np.float32(-sign * miss))
     cells = np.empty(len(free) + len(hits), np.int64)
     n = 0
+    r0, r1, c0, c1 = rows, 0, cols, 0
     for points, vote in ((hits, 2), (free, 1)):
         for k in range(len(points)):
             px, py = float(points[k, 0]), float(points[k, 1])
@@ -43,12 +46,14 @@ def _place_kernel(log_odds: np.ndarray, seen: np.ndarray, mark: np.ndarray, rows
                 mark[cell] = vote
                 cells[n] = cell
                 n += 1
+                r0, r1, c0, c1 = min(r0, i), max(r1, i + 1), min(c0, j), max(c1, j + 1)
     for k in range(n):
         cell = cells[k]
         log_odds[cell] += votes[0] if mark[cell] == 2 else votes[1]
         mark[cell] = 0
         if sign > 0:
             seen[cell] = True
+    return r0, r1, c0, c1
 
 
 class DeformableOccupancy:
@@ -72,6 +77,9 @@ class DeformableOccupancy:
         # what the messages so far add up to (percent, -1 unseen), and messages since a whole one
         self._published = np.full(self.shape, -1, np.int8)
         self._since_whole: int | None = None
+        # the cells changed since the last `update` ([r0, r1) x [c0, c1)), and the observed ones
+        self._dirty = (0, self.shape[0], 0, self.shape[1])
+        self._seen_box = (self.shape[0], 0, self.shape[1], 0)
 
     def set_base(self, grid: OccupancyGrid) -> None:
         """Lay a recorded occupancy grid (percent, -1 unknown) under the submaps."""
@@ -93,6 +101,7 @@ class DeformableOccupancy:
         self.base_seen[rows, cols] = seen
         self.log_odds += self.base_log_odds
         self.seen |= self.base_seen
+        self._touch(0, self.shape[0], 0, self.shape[1])
 
     def _place(self, pose: tuple[float, float, float], free: np.ndarray, hits: np.ndarray,
                sign: float = 1.0) -> None:
@@ -100,10 +109,18 @@ class DeformableOccupancy:
         submap moves exactly by taking it back at its old pose and adding it at its new one).
 
         A submap votes once per cell, and a cell it both saw free and hit counts as hit."""
-        _place_kernel(self.log_odds.reshape(-1), self.seen.reshape(-1), self._scratch,
-                      self.shape[0], self.shape[1], np.asarray(pose, dtype=np.float64),
-                      self.origin, float(self.res), free, hits,
-                      float(self.hit), float(self.miss), float(sign))
+        self._touch(*_place_kernel(self.log_odds.reshape(-1), self.seen.reshape(-1),
+                                   self._scratch, self.shape[0], self.shape[1],
+                                   np.asarray(pose, dtype=np.float64), self.origin,
+                                   float(self.res), free, hits, float(self.hit),
+                                   float(self.miss), float(sign)))
+
+    def _touch(self, r0: int, r1: int, c0: int, c1: int) -> None:
+        """Cells [r0, r1) x [c0, c1) may have changed."""
+        if r0 >= r1:
+            return
+        d = self._dirty
+        self._dirty = (min(d[0], r0), max(d[1], r1), min(d[2], c0), max(d[3], c1))
 
     def add(self, key: int, pose: tuple[float, float, float], free: np.ndarray,
             hits: np.ndarray) -> None:
@@ -139,6 +156,7 @@ class DeformableOccupancy:
                 moving.append(key)
         if 2 * len(moving) > len(self.submaps):
             self.log_odds[:] = self.base_log_odds
+            self._touch(0, self.shape[0], 0, self.shape[1])
             for key in moving:
                 self.placed[key] = poses[key]
             for key in sorted(self.submaps):
@@ -165,16 +183,13 @@ class DeformableOccupancy:
         publication, empty when none did). Patching the previous messages with it gives
         `message` exactly (`OccupancyGrid.patched`): the observed part only grows, so a
         newly seen cell is a changed one."""
-        window = self._observed()
+        window = self._observed_update()
         empty = np.zeros((0, 0), np.int8)
         if window is None:
             whole = self._since_whole is None
             self._since_whole = 0 if whole else self._since_whole + 1
             return whole, self._grid(stamp_ns, 0, 0, empty)
-        r0, c0, percent = window
-        rows, cols = slice(r0, r0 + percent.shape[0]), slice(c0, c0 + percent.shape[1])
-        changed = percent != self._published[rows, cols]
-        self._published[rows, cols] = percent
+        r0, c0, percent, changed = window
         due = self._since_whole is None or self._since_whole + 1 >= whole_every
         ch_rows, ch_cols = np.nonzero(changed.any(axis=1))[0], np.nonzero(changed.any(axis=0))[0]
         if not due and len(ch_rows) == 0:
@@ -188,6 +203,34 @@ class DeformableOccupancy:
                 return False, self._grid(stamp_ns, r0 + a, c0 + c, percent[a:b, c:d].copy())
         self._since_whole = 0
         return True, self._grid(stamp_ns, r0, c0, percent)
+
+    def _observed_update(self) -> tuple[int, int, np.ndarray, np.ndarray] | None:
+        """`_observed` (the observed window and its percent), and which of its cells changed
+        since the last call, from the cells changed since (`_dirty`) alone: the others keep
+        their log-odds and their mark, so their percent is the one published."""
+        d0, d1, e0, e1 = self._dirty
+        self._dirty = (self.shape[0], 0, self.shape[1], 0)
+        if d0 < d1:
+            seen = self.seen[d0:d1, e0:e1]
+            rows, cols = np.nonzero(seen.any(axis=1))[0], np.nonzero(seen.any(axis=0))[0]
+            if len(rows):
+                b = self._seen_box
+                self._seen_box = (min(b[0], d0 + int(rows[0])), max(b[1], d0 + int(rows[-1]) + 1),
+                                  min(b[2], e0 + int(cols[0])), max(b[3], e0 + int(cols[-1]) + 1))
+        r0, r1, c0, c1 = self._seen_box
+        if r0 >= r1:
+            return None
+        changed = np.zeros((r1 - r0, c1 - c0), bool)
+        if d0 < d1:  # the changed cells, within the observed window
+            a0, a1, b0, b1 = max(d0, r0), min(d1, r1), max(e0, c0), min(e1, c1)
+            if a0 < a1 and b0 < b1:
+                lo = np.clip(self.log_odds[a0:a1, b0:b1], -self.clamp, self.clamp)
+                percent = np.rint(100.0 / (1.0 + np.exp(-lo))).astype(np.int8)
+                percent[~self.seen[a0:a1, b0:b1]] = -1
+                part = self._published[a0:a1, b0:b1]
+                changed[a0 - r0:a1 - r0, b0 - c0:b1 - c0] = percent != part
+                part[...] = percent
+        return r0, c0, self._published[r0:r1, c0:c1].copy(), changed
 
     def _observed(self) -> tuple[int, int, np.ndarray] | None:
         """The bounding window of the observed cells: its first row and column and its cells
