@@ -72,13 +72,9 @@ def _text(entity: SceneEntity, x: float, y: float, text: str, color: Color) -> N
     t.pose.orientation.w = 1.0
 
 
-def ellipse_xy(x: float, y: float, cov_xy: np.ndarray, n: int = ELLIPSE_POINTS) -> np.ndarray:
-    """The 95 % confidence ellipse of a 2x2 position covariance, as n points."""
-    return ellipses_xy(np.array([[x, y]]), np.asarray(cov_xy, dtype=float).reshape(1, 2, 2), n)[0]
-
-
 def ellipses_xy(xy: np.ndarray, covs: np.ndarray, n: int = ELLIPSE_POINTS) -> np.ndarray:
-    """`ellipse_xy` of many: centres (N, 2), covariances (N, 2, 2); (N, n, 2) points."""
+    """The 95 % confidence ellipses of 2x2 position covariances (N, 2, 2) about centres (N, 2),
+    as n points each: (N, n, 2)."""
     vals, vecs = np.linalg.eigh(covs)
     axes = np.sqrt(np.maximum(vals, 0.0) * CHI2_2DOF_95)  # (N, 2)
     a = np.linspace(0.0, 2 * math.pi, n, endpoint=False)
@@ -225,10 +221,10 @@ class Viz:
         _set_stamp(poses, env.stamp_ns)
         changed = False
         lines = []
-        if g.keys:
-            covs = np.asarray(g.covariances, dtype=float).reshape(-1, 3, 3)[:, :2, :2]
-            every = np.round(ellipses_xy(np.asarray(g.poses, dtype=float)[:, :2], covs), 2)
-        for key, pose, xy in zip(g.keys, g.poses, every if g.keys else (), strict=True):
+        covs = np.asarray(g.covariances, dtype=float).reshape(-1, 3, 3)[:, :2, :2]
+        centres = np.asarray(g.poses, dtype=float).reshape(-1, 3)[:, :2]
+        for key, pose, xy in zip(g.keys, g.poses, np.round(ellipses_xy(centres, covs), 2),
+                                 strict=True):
             _pose_xy_yaw(poses.poses.add(), *pose)
             changed |= self._ellipses.get(key) != xy.tobytes()
             self._ellipses[key] = xy.tobytes()
