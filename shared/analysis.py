@@ -393,24 +393,18 @@ def build_virtual_map(path: Path) -> BuiltVirtualMap:
 
     from vmnav.services.mapper.builder import build
     from vmnav.services.mapper.service import params_of
-    from vmnav.shared import occupancy_feed
     from vmnav.shared.config import load_config
     from vmnav.shared.errors import RecordingError
+    from vmnav.shared.prior import read_exploration
 
-    graph_env, occupancy = None, None
-    for env in iter_envelopes(path):
-        if env.topic == topics.SLAM_GRAPH:
-            graph_env = env
-        elif env.topic in occupancy_feed.TOPICS:
-            occupancy = occupancy_feed.follow(occupancy, env)
-    missing = [t for t, v in ((topics.SLAM_GRAPH, graph_env),
-                              (topics.SLAM_OCCUPANCY, occupancy)) if v is None]
-    if missing:
+    found = read_exploration(path, scans=False)
+    if missing := found.missing():
         raise RecordingError(f"{path} has no {' or '.join(missing)}: record an exploration "
                              "first (vmnav explore ENV)")
+    assert found.graph is not None and found.occupancy is not None
     cfg = recorded_config(path) or load_config()
-    graph = graph_env.decode()
-    stamp = max(graph_env.stamp_ns, occupancy.stamp_ns)
+    graph, occupancy = found.graph.decode(), found.occupancy
+    stamp = max(found.graph.stamp_ns, occupancy.stamp_ns)
     t0 = time.perf_counter()
     vm = build(graph, occupancy, params_of(cfg), stamp)
     return BuiltVirtualMap(vm, graph, cfg, stamp, time.perf_counter() - t0)

@@ -349,24 +349,18 @@ def _config_file(settings: Settings) -> Path:
 
 def slim_prior(recording: Path, out: Path) -> None:
     """What a mission reads of an exploration (`shared/prior.py`), with its metadata."""
-    from vmnav.shared import occupancy_feed
     from vmnav.shared.bus import Envelope
-    from vmnav.shared.recording import RecordingWriter, iter_envelopes, read_metadata
+    from vmnav.shared.prior import read_exploration
+    from vmnav.shared.recording import RecordingWriter, read_metadata
 
-    last, occupancy = {}, None
+    found = read_exploration(recording)
+    last = [found.graph] if found.graph is not None else []
+    if found.occupancy is not None:  # the patches made whole: the slim prior has one grid
+        last.append(Envelope.wrap(topics.SLAM_OCCUPANCY, found.occupancy.stamp_ns,
+                                  found.occupancy))
     writer = RecordingWriter(out, read_metadata(recording))
     try:
-        for env in iter_envelopes(recording):
-            if env.topic == topics.SLAM_SCAN:
-                writer.write(env)
-            elif env.topic == topics.SLAM_GRAPH:
-                last[env.topic] = env
-            elif env.topic in occupancy_feed.TOPICS:
-                occupancy = occupancy_feed.follow(occupancy, env)
-        if occupancy is not None:  # the patches made whole: the slim prior has one grid
-            last[topics.SLAM_OCCUPANCY] = Envelope.wrap(topics.SLAM_OCCUPANCY,
-                                                        occupancy.stamp_ns, occupancy)
-        for env in sorted(last.values(), key=lambda e: e.stamp_ns):
+        for env in [*found.scans, *sorted(last, key=lambda e: e.stamp_ns)]:
             writer.write(env)
     finally:
         writer.close()

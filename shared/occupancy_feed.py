@@ -9,8 +9,6 @@ same way. docs/DESIGN.md, "Topics and messages".
 
 from __future__ import annotations
 
-from collections.abc import Iterable
-
 from vmnav.shared import topics
 from vmnav.shared.bus import Envelope
 from vmnav.shared.messages import OccupancyGrid
@@ -27,11 +25,3 @@ def follow(current: OccupancyGrid | None, env: Envelope) -> OccupancyGrid | None
         return grid
     return None if current is None else current.patched(grid)
 
-
-def last(envelopes: Iterable[Envelope]) -> OccupancyGrid | None:
-    """The grid after the last occupancy message of `envelopes` (other topics are skipped)."""
-    grid = None
-    for env in envelopes:
-        if env.topic in TOPICS:
-            grid = follow(grid, env)
-    return grid

@@ -1,6 +1,6 @@
 """The prior a mission starts from (docs/DESIGN.md, "Runs and recordings"): the last
-`slam/graph`, every keyframe's `slam/scan` and the last `slam/occupancy` of an exploration
-recording.
+`slam/graph`, every keyframe's `slam/scan` and the occupancy grid (the last whole
+`slam/occupancy` with the patches after it) of an exploration recording (`read_exploration`).
 
 Finding those means reading the whole recording (a 24-minute exploration is some 250 MB of
 sonar images: tens of seconds), and every process of a mission that needs the prior (the
@@ -24,6 +24,7 @@ import numpy as np
 
 from vmnav.shared import occupancy_feed, topics
 from vmnav.shared.analysis import recorded_config
+from vmnav.shared.bus import Envelope
 from vmnav.shared.errors import RecordingError
 from vmnav.shared.messages import KeyframeScan, OccupancyGrid, PoseGraph
 from vmnav.shared.recording import iter_envelopes
@@ -68,31 +69,49 @@ def _load(path: Path, mtime_ns: int, size: int) -> Prior:
     return _decode(path, *payloads)
 
 
+@dataclass(frozen=True)
+class ExplorationMap:
+    """What a mission reads of an exploration recording, as recorded."""
+
+    graph: Envelope | None  # the last slam/graph
+    scans: list[Envelope]  # every slam/scan, in recorded order
+    occupancy: OccupancyGrid | None  # the last whole slam/occupancy with the patches after it
+
+    def missing(self) -> list[str]:
+        """The topics it lacks to be a prior."""
+        return [t for t, v in ((topics.SLAM_GRAPH, self.graph),
+                               (topics.SLAM_OCCUPANCY, self.occupancy)) if v is None]
+
+
+def read_exploration(path: Path, scans: bool = True) -> ExplorationMap:
+    """One pass over recording `path` for its `ExplorationMap` (scans=False: without them)."""
+    graph, kept, occupancy = None, [], None
+    for env in iter_envelopes(path):
+        if env.topic == topics.SLAM_SCAN:
+            if scans:
+                kept.append(env)
+        elif env.topic == topics.SLAM_GRAPH:
+            graph = env
+        elif env.topic in occupancy_feed.TOPICS:
+            occupancy = occupancy_feed.follow(occupancy, env)
+    return ExplorationMap(graph, kept, occupancy)
+
+
 Payloads = tuple[bytes, list[bytes], bytes, str]
 """The encoded last graph, every scan in recorded order, the last occupancy, and the world."""
 
 
 def _read_recording(path: Path) -> Payloads:
-    last: dict[str, bytes] = {}
-    scans: list[bytes] = []
-    occupancy = None
-    for env in iter_envelopes(path):
-        if env.topic == topics.SLAM_SCAN:
-            scans.append(env.payload)
-        elif env.topic == topics.SLAM_GRAPH:
-            last[env.topic] = env.payload
-        elif env.topic in occupancy_feed.TOPICS:
-            occupancy = occupancy_feed.follow(occupancy, env)
-    if occupancy is not None:
-        last[topics.SLAM_OCCUPANCY] = occupancy.encode()
-    missing = [t for t in (topics.SLAM_GRAPH, topics.SLAM_OCCUPANCY) if t not in last]
-    if missing:
+    found = read_exploration(path)
+    if missing := found.missing():
         raise RecordingError(
             f"{path} cannot be a mission's prior: it has no {' or '.join(missing)} (record an "
             "exploration with `vmnav explore ENV` and pass that file)")
+    assert found.graph is not None and found.occupancy is not None
     cfg = recorded_config(path)
     world = cfg.mission.world if cfg else ""
-    return last[topics.SLAM_GRAPH], scans, last[topics.SLAM_OCCUPANCY], world
+    return (found.graph.payload, [s.payload for s in found.scans], found.occupancy.encode(),
+            world)
 
 
 def _read_compact(path: Path, stamp: np.ndarray) -> Payloads | None:

@@ -15,6 +15,7 @@ from vmnav.shared import occupancy_feed, topics
 from vmnav.shared.analysis import slam_report
 from vmnav.shared.config import load_config
 from vmnav.shared.messages import OccupancyGrid, PoseGraph
+from vmnav.shared.prior import read_exploration
 from vmnav.shared.recording import inspect, iter_envelopes, payload_digest
 from vmnav.shared.runs import launch
 from vmnav.shared.wiring import RunContext, build, graph
@@ -63,7 +64,7 @@ def test_exploration_publishes_pose_graph_scans_and_map(runs):
     assert len(graph_msg.keys) == counts["slam/graph"]
     g, values = rebuild(graph_msg)
     assert g.size() == len(graph_msg.factors) and values.size() == len(graph_msg.keys)
-    grid: OccupancyGrid = occupancy_feed.last(iter_envelopes(path))
+    grid: OccupancyGrid = read_exploration(path, scans=False).occupancy
     assert (grid.occupancy >= 50).sum() > 20 and (grid.occupancy == -1).any()
     report = slam_report(path)
     assert report.keyframes == len(graph_msg.keys)
