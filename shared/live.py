@@ -21,7 +21,7 @@ import sys
 import threading
 from typing import Any
 
-from vmnav.shared import topics
+from vmnav.shared import occupancy_feed, topics
 from vmnav.shared.bus import Envelope, decode_batch
 from vmnav.shared.errors import RunError, VmnavError
 from vmnav.shared.netcheck import DEFAULT_HOST, FOXGLOVE_PORT
@@ -79,8 +79,6 @@ class LiveServer:
         return ch
 
     def publish(self, envs: list[Envelope]) -> None:
-        from vmnav.shared import occupancy_feed
-
         derived = self.viz.feed(envs) if self.viz is not None else []
         for env in envs:
             if env.topic in occupancy_feed.TOPICS:

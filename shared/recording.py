@@ -17,6 +17,7 @@ from pathlib import Path
 from typing import Any
 
 from mcap.exceptions import McapError
+from mcap.reader import SeekingReader
 from mcap.records import Attachment, Channel, DataEnd, Footer, Message, Metadata, Schema
 from mcap.stream_reader import StreamReader
 from mcap.writer import CompressionType, Writer
@@ -324,8 +325,6 @@ def read_metadata(path: Path) -> dict[str, dict[str, str]]:
     """Every metadata record of the file: through the summary's index when the file has one
     (a finished recording: a few seeks), else by reading the whole file."""
     _check_file(path)
-    from mcap.reader import SeekingReader
-
     try:
         with open(path, "rb") as f:
             reader = SeekingReader(f, validate_crcs=True)

@@ -190,8 +190,8 @@ class Planner:
         cfg = self.cfg
         assert self.occupancy is not None and self.goal is not None
         if self.base is None:
-            # distances kept up to the widest clearance a replan may try (clearance_levels)
-            reach = max(cfg.clearance_max_m, cfg.clearance_m) + self.occupancy.resolution_m
+            # distances kept up to the widest clearance a replan may try
+            reach = self.widest_clearance_m + self.occupancy.resolution_m
             self.base = ClearanceMap(self.occupancy, cfg.occupied_percent, cfg.clearance_m,
                                      self.bounds, reach)
         else:
@@ -321,6 +321,11 @@ class Planner:
                                   False))
         return options
 
+    @property
+    def widest_clearance_m(self) -> float:
+        """The widest clearance `clearance_levels` may give."""
+        return max(self.cfg.clearance_max_m, self.cfg.clearance_m)
+
     def clearance_levels(self) -> list[float]:
         """The clearances a replan tries, widest first: planner.clearance_m grown by
         planner.clearance_sigmas standard deviations of the position estimate (at most
@@ -330,8 +335,8 @@ class Planner:
         assert self.pose is not None
         cov = np.asarray(self.pose.covariance, dtype=float).reshape(3, 3)[:2, :2]
         sigma = math.sqrt(max(float(np.linalg.eigvalsh(cov).max()), 0.0))
-        top = max(cfg.clearance_max_m, cfg.clearance_m)
-        grown = min(top, cfg.clearance_m + math.ceil(4 * cfg.clearance_sigmas * sigma) / 4)
+        grown = min(self.widest_clearance_m,
+                    cfg.clearance_m + math.ceil(4 * cfg.clearance_sigmas * sigma) / 4)
         levels = [grown, cfg.clearance_m + math.ceil(2 * (grown - cfg.clearance_m)) / 4,
                   cfg.clearance_m]
         return sorted(set(levels), reverse=True)
