@@ -57,14 +57,11 @@ def plot(
 
 def _loop_closures(file: Path, allow_truncated: bool):  # type: ignore[no-untyped-def]
     """The last slam/graph's keyframe positions and its loop factors' key pairs, if any."""
-    from vmnav.shared import topics
+    from vmnav.shared import graph_feed
     from vmnav.shared.recording import iter_envelopes
 
-    last = None
-    for env in iter_envelopes(file, allow_truncated):
-        if env.topic == topics.SLAM_GRAPH:
-            last = env
-    return last.decode() if last is not None else None
+    found = graph_feed.last(iter_envelopes(file, allow_truncated))
+    return found[0] if found else None
 
 
 def inspect(

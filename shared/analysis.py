@@ -176,13 +176,11 @@ def _relative(a: np.ndarray, b: np.ndarray) -> np.ndarray:
 
 def slam_report(path: Path, allow_truncated: bool = False) -> SlamReport:
     """SLAM against the truth of its own recording (the quality figures of the SLAM issue)."""
-    from vmnav.shared.messages import PoseGraph
+    from vmnav.shared import graph_feed
 
     run = load_run(path, allow_truncated)
-    graph: PoseGraph | None = None
-    for env in iter_envelopes(path, allow_truncated):
-        if env.topic == topics.SLAM_GRAPH:
-            graph = PoseGraph.decode(env.payload)
+    found = graph_feed.last(iter_envelopes(path, allow_truncated))
+    graph = found[0] if found else None
     if graph is None or run.estimate is None:
         raise ValueError(f"{path} has no slam/graph: not a SLAM run")
     est = run.estimate
@@ -323,11 +321,13 @@ class MissionReport:
 def mission_report(path: Path, allow_truncated: bool = False, run: RunData | None = None,
                    trace: MissionTrace | None = None) -> MissionReport:
     """The mission's summary figures; `run` and `trace`, when already read, are not read again."""
+    from vmnav.shared import graph_feed
+
     run = run or load_run(path, allow_truncated)
     trace = trace or mission_trace(path, allow_truncated, run)
     replans = revisits = 0
     timing: dict[str, list[float]] = {"utility": [], "astar": []}
-    loops, first_key = 0, None
+    graph, first_key = None, None
     for env in iter_envelopes(path, allow_truncated):
         if env.topic == topics.PATH:
             m = json.loads(env.payload)
@@ -338,12 +338,13 @@ def mission_report(path: Path, allow_truncated: bool = False, run: RunData | Non
             m = json.loads(env.payload)
             if m["name"] in timing:
                 timing[m["name"]].append(m["wall_s"] * 1e3)
-        elif env.topic == topics.SLAM_GRAPH:
-            m = json.loads(env.payload)
-            if first_key is None:  # the first graph ends with the mission's first keyframe
-                first_key = m["keys"][-1]
-            # loops this mission closed: to keyframes of its own or of the prior
-            loops = sum(f["kind"] == "loop" and max(f["keys"]) > first_key for f in m["factors"])
+        elif env.topic in graph_feed.TOPICS:
+            graph = graph_feed.follow(graph, env)
+            if first_key is None and graph is not None:
+                first_key = graph.keys[-1]  # the first graph ends with the mission's first keyframe
+    # loops this mission closed: to keyframes of its own or of the prior
+    loops = 0 if graph is None else sum(f.kind == "loop" and max(f.keys) > first_key
+                                        for f in graph.factors)
     u, e = trace.uncertainty, trace.error_m
     nan = float("nan")
     return MissionReport(

@@ -333,6 +333,10 @@ class SlamConfig(_Section):
     occupancy_move_m: float = Field(0.1, gt=0, description="a submap moves with its keyframe "
                                     "once the keyframe (or its scan's far end) moved this far")
     occupancy_move_deg: float = Field(0.5, gt=0, description="... or turned this much")
+    graph_whole_every: int = Field(20, ge=1, description="keyframes: the whole graph goes out "
+                                   "on slam/graph at every this many (and when half its "
+                                   "keyframes changed), what changed on slam/graph_patch at "
+                                   "the others; 1: whole always")
     occupancy_whole_every: int = Field(20, ge=1, description="keyframes: the whole grid goes "
                                        "out on slam/occupancy at every this many (and when "
                                        "most of it changed), the changed cells on "

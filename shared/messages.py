@@ -341,7 +341,12 @@ class Factor(JsonMessage):
 
 
 class PoseGraph(JsonMessage):
-    """All keyframes (key, stamp, pose in `map`, marginal covariance) and every factor."""
+    """All keyframes (key, stamp, pose in `map`, marginal covariance) and every factor.
+
+    On `slam/graph_patch` (shared/graph_feed.py) the same fields carry what changed since the
+    previous graph message: the keyframes that are new or whose pose or marginal changed, in key
+    order, and the factors added since, the first of them at index `first_factor` of the whole
+    graph's factors (which only grow). A whole graph has `first_factor` 0."""
 
     SCHEMA_NAME: ClassVar[str] = "vmnav.PoseGraph"
     keys: tuple[int, ...]
@@ -350,6 +355,53 @@ class PoseGraph(JsonMessage):
     covariances: tuple[Mat3, ...]
     factors: tuple[Factor, ...]
     loops_rejected: int = 0  # loop matches turned down: ambiguous, or left out by PCM
+    first_factor: int = 0
+
+    def patched(self, patch: PoseGraph) -> PoseGraph:
+        """This graph with `patch` (a `slam/graph_patch` message) applied: its keyframes
+        replace the ones of the same key, the new ones (keys beyond the last) follow in order,
+        its factors are appended. The result is a new whole graph, equal to the one the sender
+        would have sent whole."""
+        if patch.first_factor != len(self.factors):
+            raise MessageError(f"a graph patch whose factors start at {patch.first_factor} "
+                               f"cannot follow a graph of {len(self.factors)} factors (a "
+                               "message between them was lost)")
+        index = {k: i for i, k in enumerate(self.keys)}
+        keys, stamps = list(self.keys), list(self.stamps_ns)
+        poses, covs = list(self.poses), list(self.covariances)
+        last = self.keys[-1] if self.keys else None
+        for k, t, p, c in zip(patch.keys, patch.stamps_ns, patch.poses, patch.covariances,
+                              strict=True):
+            i = index.get(k)
+            if i is not None:
+                stamps[i], poses[i], covs[i] = t, p, c
+                continue
+            if last is not None and k <= last:
+                raise MessageError(f"a graph patch adds keyframe {k}, not after the last "
+                                   f"keyframe {last}")
+            keys.append(k), stamps.append(t), poses.append(p), covs.append(c)
+            last = k
+        # validated fields both sides: construct without validating them again
+        return PoseGraph.model_construct(
+            keys=tuple(keys), stamps_ns=tuple(stamps), poses=tuple(poses),
+            covariances=tuple(covs), factors=self.factors + patch.factors,
+            loops_rejected=patch.loops_rejected, first_factor=0)
+
+    def patch_since(self, previous: PoseGraph) -> PoseGraph:
+        """The `slam/graph_patch` message that turns `previous` into this graph
+        (`previous.patched(...)` equals it): the keyframes new or changed since, the factors
+        added since. `previous`'s factors must be the first of this graph's."""
+        before = {k: (t, p, c) for k, t, p, c in zip(previous.keys, previous.stamps_ns,
+                                                     previous.poses, previous.covariances,
+                                                     strict=True)}
+        rows = [(k, t, p, c) for k, t, p, c in zip(self.keys, self.stamps_ns, self.poses,
+                                                   self.covariances, strict=True)
+                if before.get(k) != (t, p, c)]
+        n = len(previous.factors)
+        return PoseGraph.model_construct(
+            keys=tuple(r[0] for r in rows), stamps_ns=tuple(r[1] for r in rows),
+            poses=tuple(r[2] for r in rows), covariances=tuple(r[3] for r in rows),
+            factors=self.factors[n:], loops_rejected=self.loops_rejected, first_factor=n)
 
 
 def _packed_fields(names: tuple[str, ...], numeric_type: int, size: int) -> list[Any]:

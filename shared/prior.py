@@ -1,6 +1,7 @@
-"""The prior a mission starts from (docs/DESIGN.md, "Runs and recordings"): the last
-`slam/graph`, every keyframe's `slam/scan` and the occupancy grid (the last whole
-`slam/occupancy` with the patches after it) of an exploration recording (`read_exploration`).
+"""The prior a mission starts from (docs/DESIGN.md, "Runs and recordings"): the graph (the last
+whole `slam/graph` with the patches after it), every keyframe's `slam/scan` and the occupancy
+grid (the last whole `slam/occupancy` with the patches after it) of an exploration recording
+(`read_exploration`).
 
 Finding those means reading the whole recording (a 24-minute exploration is some 250 MB of
 sonar images: tens of seconds), and every process of a mission that needs the prior (the
@@ -22,7 +23,7 @@ from pathlib import Path
 
 import numpy as np
 
-from vmnav.shared import occupancy_feed, topics
+from vmnav.shared import graph_feed, occupancy_feed, topics
 from vmnav.shared.analysis import recorded_config
 from vmnav.shared.bus import Envelope
 from vmnav.shared.errors import RecordingError
@@ -73,7 +74,7 @@ def _load(path: Path, mtime_ns: int, size: int) -> Prior:
 class ExplorationMap:
     """What a mission reads of an exploration recording, as recorded."""
 
-    graph: Envelope | None  # the last slam/graph
+    graph: Envelope | None  # the last graph, whole (on slam/graph, stamped as the last message)
     scans: list[Envelope]  # every slam/scan, in recorded order
     occupancy: OccupancyGrid | None  # the last whole slam/occupancy with the patches after it
 
@@ -85,16 +86,19 @@ class ExplorationMap:
 
 def read_exploration(path: Path, scans: bool = True) -> ExplorationMap:
     """One pass over recording `path` for its `ExplorationMap` (scans=False: without them)."""
-    graph, kept, occupancy = None, [], None
+    graph, last, kept, occupancy = None, None, [], None
     for env in iter_envelopes(path):
         if env.topic == topics.SLAM_SCAN:
             if scans:
                 kept.append(env)
-        elif env.topic == topics.SLAM_GRAPH:
-            graph = env
+        elif env.topic in graph_feed.TOPICS:
+            graph, last = graph_feed.follow(graph, env), env
         elif env.topic in occupancy_feed.TOPICS:
             occupancy = occupancy_feed.follow(occupancy, env)
-    return ExplorationMap(graph, kept, occupancy)
+    if last is not None and last.topic != topics.SLAM_GRAPH and graph is not None:
+        # the last graph whole, as the patches after the last whole one made it
+        last = Envelope(topics.SLAM_GRAPH, last.stamp_ns, graph.encode(), last.publisher)
+    return ExplorationMap(last if graph is not None else None, kept, occupancy)
 
 
 Payloads = tuple[bytes, list[bytes], bytes, str]

@@ -23,6 +23,7 @@ SETPOINT = "control/setpoint"
 PROGRESS = "control/progress"
 SLAM_POSE = "slam/pose"
 SLAM_GRAPH = "slam/graph"
+SLAM_GRAPH_PATCH = "slam/graph_patch"  # what changed since (shared/graph_feed.py)
 SLAM_SCAN = "slam/scan"
 SLAM_OCCUPANCY = "slam/occupancy"
 SLAM_OCCUPANCY_PATCH = "slam/occupancy_patch"  # the cells changed since (shared/occupancy_feed.py)
@@ -53,6 +54,7 @@ _TYPES: dict[str, type] = {
     PROGRESS: m.GuidanceProgress,
     SLAM_POSE: m.PoseEstimate,
     SLAM_GRAPH: m.PoseGraph,
+    SLAM_GRAPH_PATCH: m.PoseGraph,
     SLAM_SCAN: m.KeyframeScan,
     SLAM_OCCUPANCY: m.OccupancyGrid,
     SLAM_OCCUPANCY_PATCH: m.OccupancyGrid,

@@ -9,7 +9,7 @@ the recorder, and the live server, derive from what they receive:
 | `viz/truth` | foxglove.PoseInFrame | `sim/truth`, one per tick |
 | `viz/estimate` | foxglove.PoseInFrame | `slam/pose` |
 | `viz/tf` | foxglove.FrameTransforms | `slam/pose`: map -> base_link, base_link -> sonar |
-| `viz/keyframes` | foxglove.PosesInFrame | `slam/graph` |
+| `viz/keyframes` | foxglove.PosesInFrame | `slam/graph` and its patches |
 | `viz/error` | vmnav.EstimateError (JSON) | `slam/pose` against the last `sim/truth` |
 | `viz/scene` | foxglove.SceneUpdate | the world's structures (once), `mission/goal`, |
 | | | `planner/path`, `planner/candidates` (with utilities), `slam/graph` (95 % ellipses) |
@@ -35,7 +35,7 @@ from foxglove_schemas_protobuf.PosesInFrame_pb2 import PosesInFrame
 from foxglove_schemas_protobuf.SceneEntity_pb2 import SceneEntity
 from foxglove_schemas_protobuf.SceneUpdate_pb2 import SceneUpdate
 
-from vmnav.shared import topics
+from vmnav.shared import graph_feed, topics
 from vmnav.shared.bus import Envelope
 from vmnav.shared.messages import SONAR_FRAME, EstimateError, _pose_xy_yaw, _set_stamp
 
@@ -93,6 +93,7 @@ class Viz:
         self._started = False
         self._last_truth_tick = -1
         self._last_graph_ns: int | None = None
+        self._graph_msg: Any = None  # the graph, its patches applied (shared/graph_feed.py)
         self._ellipses: dict[int, bytes] = {}
         self._truth: Any = None  # the last sim/truth: the estimate's stamp's, in lockstep order
 
@@ -212,11 +213,13 @@ class Viz:
         return [self._scene(env.stamp_ns, [e])]
 
     def _graph(self, env: Envelope) -> list[Envelope]:
-        if (self._last_graph_ns is not None
-                and env.stamp_ns - self._last_graph_ns < self.graph_period_ns):
+        self._graph_msg = graph_feed.follow(self._graph_msg, env)
+        if self._graph_msg is None or (self._last_graph_ns is not None
+                                       and env.stamp_ns - self._last_graph_ns
+                                       < self.graph_period_ns):
             return []
         self._last_graph_ns = env.stamp_ns
-        g = env.decode()
+        g = self._graph_msg
         poses = PosesInFrame(frame_id=MAP)
         _set_stamp(poses, env.stamp_ns)
         changed = False
@@ -245,6 +248,7 @@ _HANDLERS = {
     topics.PATH: Viz._path,
     topics.CANDIDATES: Viz._candidates,
     topics.SLAM_GRAPH: Viz._graph,
+    topics.SLAM_GRAPH_PATCH: Viz._graph,
 }
 
 

@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 
 from vmnav.services.slam.backend import X, rebuild
-from vmnav.shared import occupancy_feed, topics
+from vmnav.shared import graph_feed, occupancy_feed, topics
 from vmnav.shared.analysis import slam_report
 from vmnav.shared.config import load_config
 from vmnav.shared.messages import OccupancyGrid, PoseGraph
@@ -53,15 +53,13 @@ def test_exploration_publishes_pose_graph_scans_and_map(runs):
     path = runs / "zenoh.mcap"
     counts = {c.topic: c.count for c in inspect(path).channels}
     assert counts["slam/pose"] >= 890  # every tick once the first keyframe exists
-    assert counts["slam/graph"] == counts["slam/scan"] > 15
-    # the map once per keyframe: the whole grid every 20th (and when most of it changed)
-    assert counts["slam/occupancy"] + counts["slam/occupancy_patch"] == counts["slam/graph"]
-    assert counts["slam/occupancy"] >= 2
-    last = {}
-    for env in iter_envelopes(path):
-        last[env.topic] = env
-    graph_msg: PoseGraph = last["slam/graph"].decode()
-    assert len(graph_msg.keys) == counts["slam/graph"]
+    # the graph and the map once per keyframe: whole every 20th (and when most of it changed)
+    keyframes = counts["slam/scan"]
+    assert counts["slam/graph"] + counts.get("slam/graph_patch", 0) == keyframes > 15
+    assert counts["slam/occupancy"] + counts["slam/occupancy_patch"] == keyframes
+    assert counts["slam/occupancy"] >= 2 and counts["slam/graph"] >= 2
+    graph_msg: PoseGraph = graph_feed.last(iter_envelopes(path))[0]
+    assert len(graph_msg.keys) == keyframes
     g, values = rebuild(graph_msg)
     assert g.size() == len(graph_msg.factors) and values.size() == len(graph_msg.keys)
     grid: OccupancyGrid = read_exploration(path, scans=False).occupancy
@@ -71,36 +69,50 @@ def test_exploration_publishes_pose_graph_scans_and_map(runs):
     assert report.slam_rmse_m < 5.0 and np.isfinite(report.mean_nees)
 
 
-def test_patched_occupancy_is_the_whole_grid_at_every_keyframe_in_a_fraction_of_the_bytes(
-        runs, tmp_path):
-    # the same exploration with the whole grid at every keyframe: every consumer's map (the
-    # patches followed) is the same at every keyframe, and so is everything else SLAM says
-    explore(tmp_path / "whole.mcap", "inproc", occupancy_whole_every=1)
+def test_patched_graph_and_occupancy_are_the_whole_ones_at_every_keyframe_in_fewer_bytes(
+        tmp_path):
+    # the same exploration with the whole graph and grid at every keyframe: every consumer's
+    # graph and map (the patches followed) are the same at every keyframe, and so is
+    # everything else SLAM says. The pool's 30 keyframes are all recent ones (their marginals
+    # recomputed at every keyframe), which makes every graph whole: with 5 recent ones, the
+    # graphs are patches after the first ten
+    explore(tmp_path / "patched.mcap", "inproc", marginals_recent=5)
+    explore(tmp_path / "whole.mcap", "inproc", occupancy_whole_every=1, graph_whole_every=1,
+            marginals_recent=5)
+    counts = {c.topic: c.count for c in inspect(tmp_path / "patched.mcap").channels}
+    assert counts["slam/graph_patch"] > 10 and counts["slam/occupancy_patch"] > 10, counts
 
-    def maps(path):
-        held, out, size = None, [], 0
+    def held(path, feed):
+        now, out, size = None, [], 0
         for env in iter_envelopes(path):
-            if env.topic in occupancy_feed.TOPICS:
-                held = occupancy_feed.follow(held, env)
-                out.append(held)
+            if env.topic in feed.TOPICS:
+                now = feed.follow(now, env)
+                out.append((env.stamp_ns, now))
                 size += len(env.payload)
         return out, size
 
-    (patched, patched_bytes), (whole, whole_bytes) = maps(runs / "inproc.mcap"), maps(
-        tmp_path / "whole.mcap")
+    (patched, patched_bytes), (whole, whole_bytes) = (
+        held(p, occupancy_feed) for p in (tmp_path / "patched.mcap", tmp_path / "whole.mcap"))
     assert len(patched) == len(whole) > 15
-    for a, b in zip(patched, whole, strict=True):
+    for (_, a), (_, b) in zip(patched, whole, strict=True):
         assert a.stamp_ns == b.stamp_ns and a.origin_xy == b.origin_xy
         np.testing.assert_array_equal(a.occupancy, b.occupancy)
     # the pool is small: a keyframe's window (the sonar's 30 m fan) is half its map or more,
     # and the first dozen messages are whole (0.48 measured; a marina goal-1 mission: 0.08)
     assert patched_bytes < 0.6 * whole_bytes, (patched_bytes, whole_bytes)
 
-    def said(path, wanted=(topics.SLAM_POSE, topics.SLAM_GRAPH, topics.SLAM_SCAN)):
+    (patched, patched_bytes), (whole, whole_bytes) = (
+        held(p, graph_feed) for p in (tmp_path / "patched.mcap", tmp_path / "whole.mcap"))
+    assert len(patched) == len(whole) > 15
+    for (ta, a), (tb, b) in zip(patched, whole, strict=True):
+        assert ta == tb and a == b and a.encode() == b.encode()
+    assert patched_bytes < 0.5 * whole_bytes, (patched_bytes, whole_bytes)
+
+    def said(path, wanted=(topics.SLAM_POSE, topics.SLAM_SCAN)):
         return [(e.topic, e.stamp_ns, e.payload) for e in iter_envelopes(path)
                 if e.topic in wanted]
 
-    assert said(runs / "inproc.mcap") == said(tmp_path / "whole.mcap")
+    assert said(tmp_path / "patched.mcap") == said(tmp_path / "whole.mcap")
 
 
 def test_published_marginals_are_those_of_the_published_graph(tmp_path):
@@ -108,11 +120,7 @@ def test_published_marginals_are_those_of_the_published_graph(tmp_path):
     # ones it publishes must still be the graph's (here 10 recent of the run's 29; with 3 the
     # oldest heading variances are 10 % off)
     explore(tmp_path / "m.mcap", "inproc", marginals_recent=10)
-    last = None
-    for env in iter_envelopes(tmp_path / "m.mcap"):
-        if env.topic == topics.SLAM_GRAPH:
-            last = env
-    msg: PoseGraph = last.decode()
+    msg: PoseGraph = graph_feed.last(iter_envelopes(tmp_path / "m.mcap"))[0]
     g, values = rebuild(msg)
     marginals = gtsam.Marginals(g, values)
     for key, cov in zip(msg.keys, msg.covariances, strict=True):
@@ -155,8 +163,8 @@ def test_loop_search_spread_over_ticks_finds_what_it_finds_at_once(runs):
     assert stages > 20  # the fixture's route closes its loop: there is work to spread
     whole, stages = published(False)
     assert stages == 0
-    assert [o for o in whole if o[0] == topics.SLAM_GRAPH] == [
-        o for o in sliced if o[0] == topics.SLAM_GRAPH]
+    assert [o for o in whole if o[0] in graph_feed.TOPICS] == [
+        o for o in sliced if o[0] in graph_feed.TOPICS]
     assert whole == sliced
 
 
@@ -199,11 +207,15 @@ def test_old_marginals_after_a_loop_closure_are_recomputed_over_the_ticks_after_
     slam = build("slam", RunContext("t", cfg, ("slam",), None, {}))
     feed = feed_of(laps_run[0], tuple(slam.inputs), cfg.run.tick_ns, "slam")
     passes, converged, budget, used, keyframes_at_loop = 0, 0, 0, 0, 0
+    graph = None  # as a subscriber holds it
     for t in feed.ticks:
         loops = sum(f.kind == "loop" for f in slam.backend.factors)
         before = dict(slam.marginals)
         keyframes = len(slam.keyframes)
         outs = slam.step(t, feed.inboxes.get(t, []))
+        for env in outs:
+            if env.topic in graph_feed.TOPICS:
+                graph = graph_feed.follow(graph, env)
         if sum(f.kind == "loop" for f in slam.backend.factors) > loops:
             old = len(slam.keyframes) - 1 - recent
             assert slam.marginals_pending
@@ -214,7 +226,6 @@ def test_old_marginals_after_a_loop_closure_are_recomputed_over_the_ticks_after_
             for key in set(range(old)) - set(kept):
                 np.testing.assert_allclose(slam.marginals[key], slam.backend.marginal(key),
                                            rtol=1e-9, atol=1e-12)
-            graph = next(e.decode() for e in outs if e.topic == topics.SLAM_GRAPH)
             for key in kept:
                 np.testing.assert_array_equal(np.reshape(graph.covariances[key], (3, 3)),
                                               before[key])

@@ -36,6 +36,12 @@ def sample_messages() -> dict[str, object]:
                      m.Factor(kind="odometry", keys=(0, 1), measurement=(3, 0, 0.1),
                               covariance=cov)),
         ),
+        topics.SLAM_GRAPH_PATCH: m.PoseGraph(
+            keys=(1, 2), stamps_ns=(5_000_000_000, 8_000_000_000), poses=((3, 0, 0.1), (6, 0, 0.1)),
+            covariances=(cov, cov), first_factor=2, loops_rejected=1,
+            factors=(m.Factor(kind="odometry", keys=(1, 2), measurement=(3, 0, 0.0),
+                              covariance=cov),),
+        ),
         topics.SLAM_SCAN: m.KeyframeScan(5, 7, (3.0, 1.0, 0.5),
                                          np.array([[1, 2], [3, 4.5]], np.float32),
                                          np.array([200, 180], np.float32)),

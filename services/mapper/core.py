@@ -1,6 +1,6 @@
 """The virtual-map builder service.
 
-inputs:  slam/graph, slam/occupancy, slam/occupancy_patch
+inputs:  slam/graph, slam/graph_patch, slam/occupancy, slam/occupancy_patch
 outputs: map/virtual, mapper/timing (build wall time)
 
 By default the map is built once, from the first graph and occupancy map it receives (the paper
@@ -18,13 +18,13 @@ import time
 from collections.abc import Callable, Sequence
 
 from vmnav.services.mapper.builder import VirtualMapParams, build
-from vmnav.shared import occupancy_feed, topics
+from vmnav.shared import graph_feed, occupancy_feed, topics
 from vmnav.shared.bus import Envelope
 from vmnav.shared.messages import OccupancyGrid, PoseGraph, Timing, VirtualMap
 
 
 class Mapper:
-    inputs = (topics.SLAM_GRAPH, *occupancy_feed.TOPICS)
+    inputs = (*graph_feed.TOPICS, *occupancy_feed.TOPICS)
 
     def __init__(self, name: str, params: VirtualMapParams, rebuild_on_graph: bool,
                  prior: tuple[PoseGraph, OccupancyGrid] | None = None,
@@ -46,8 +46,8 @@ class Mapper:
     def step(self, t_ns: int, inbox: Sequence[Envelope]) -> list[Envelope]:
         fresh = False
         for env in inbox:
-            if env.topic == topics.SLAM_GRAPH:
-                self.graph, fresh = env.decode(), True
+            if env.topic in graph_feed.TOPICS:
+                self.graph, fresh = graph_feed.follow(self.graph, env), True
             elif env.topic in occupancy_feed.TOPICS:
                 self.occupancy = occupancy_feed.follow(self.occupancy, env)
         if self.graph is None or self.occupancy is None or (self.built and not

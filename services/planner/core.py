@@ -1,7 +1,7 @@
 """The planner service: receding-horizon planning under uncertainty (paper Sec. IV-B, IV-C).
 
 inputs:  slam/pose, slam/occupancy and its patches, map/virtual, mission/goal, and what the
-         strategy requires besides (`em`: slam/graph)
+         strategy requires besides (`em`: slam/graph and its patches)
 outputs: planner/candidates, planner/path (per replan), planner/timing
 
 Once it holds a goal, a pose, an occupancy map and what its strategy requires (`vm`: the
@@ -42,7 +42,7 @@ from vmnav.services.planner.failures import (
 from vmnav.services.planner.roadmap import ClearanceMap, Roadmap, build_prm, polyline_samples
 from vmnav.services.planner.strategies import Beliefs, Strategy, choose
 from vmnav.services.planner.utility import CostMap
-from vmnav.shared import occupancy_feed, topics
+from vmnav.shared import graph_feed, occupancy_feed, topics
 from vmnav.shared.bus import Envelope
 from vmnav.shared.config import PlannerConfig
 from vmnav.shared.messages import (
@@ -124,7 +124,11 @@ class Planner:
         self.name, self.cfg, self.strategy = name, cfg, strategy
         self.bounds, self.seed = bounds_m, seed
         # subscribe to what the strategy requires only when it does
-        self.inputs = BASE_INPUTS + tuple(t for t in strategy.requires if t not in BASE_INPUTS)
+        # a strategy that requires slam/graph follows its patches too
+        required = [f for t in strategy.requires
+                    for f in (graph_feed.TOPICS if t == topics.SLAM_GRAPH else (t,))]
+        self.inputs = BASE_INPUTS + tuple(dict.fromkeys(t for t in required
+                                                        if t not in BASE_INPUTS))
         self.outputs = (topics.CANDIDATES, topics.PATH, topics.timing(name))
         self.graph: PoseGraph | None = None
         self.goal: Goal | None = None
@@ -159,8 +163,8 @@ class Planner:
                 self.costmap = CostMap(env.decode())
             elif env.topic == topics.GOAL:
                 self.set_goal(env.decode())
-            elif env.topic == topics.SLAM_GRAPH:
-                self.graph = env.decode()
+            elif env.topic in graph_feed.TOPICS:
+                self.graph = graph_feed.follow(self.graph, env)
         if self.finished or self.goal is None or self.pose is None or self.occupancy is None:
             return []
         have = {topics.VIRTUAL_MAP: self.costmap is not None,

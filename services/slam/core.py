@@ -1,7 +1,9 @@
 """The sonar SLAM service. It consumes only sensor topics, never `sim/truth`.
 
 inputs:  sensors/dvl, sensors/imu, sensors/sonar
-outputs: slam/pose (every tick), and per keyframe slam/graph, slam/scan, the occupancy map
+outputs: slam/pose (every tick), and per keyframe the pose graph (whole on slam/graph every
+         `graph_whole_every` keyframes, what changed since on slam/graph_patch in between:
+         shared/graph_feed.py), slam/scan, the occupancy map
          (the whole grid on slam/occupancy every `occupancy_whole_every` keyframes, the cells
          changed since on slam/occupancy_patch in between: shared/occupancy_feed.py),
          slam/timing (wall time of the keyframe update, of the map update, of each stage
@@ -53,7 +55,7 @@ from vmnav.services.slam.backend import Backend, world_covariance
 from vmnav.services.slam.ekf import DeadReckoning
 from vmnav.services.slam.loops import LoopCloser
 from vmnav.services.slam.occupancy import DeformableOccupancy
-from vmnav.shared import topics
+from vmnav.shared import graph_feed, occupancy_feed, topics
 from vmnav.shared.bus import Envelope
 from vmnav.shared.config import SlamConfig
 from vmnav.shared.messages import Factor, KeyframeScan, PoseEstimate, PoseGraph, Timing
@@ -92,9 +94,10 @@ class Slam:
                  occupancy: DeformableOccupancy, loops: LoopCloser) -> None:
         self.name, self.cfg, self.dr, self.occupancy = name, cfg, dr, occupancy
         self.loops = loops
-        self.outputs = (topics.SLAM_POSE, topics.SLAM_GRAPH, topics.SLAM_SCAN,
-                        topics.SLAM_OCCUPANCY, topics.SLAM_OCCUPANCY_PATCH, topics.timing(name))
+        self.outputs = (topics.SLAM_POSE, *graph_feed.TOPICS, topics.SLAM_SCAN,
+                        *occupancy_feed.TOPICS, topics.timing(name))
         self.backend = Backend()
+        self.graph_sender = graph_feed.Sender(cfg.graph_whole_every)
         self.keyframes: list[Keyframe] = []
         self.pending = Pending()
         self.icp_accepted = 0
@@ -324,7 +327,8 @@ class Slam:
             covariances=tuple(_cov9(self.marginals[k]) for k in keys),
             factors=tuple(self.backend.factors), loops_rejected=self.loops.rejected)
         stamp = kf.stamp_ns
-        out.append(Envelope.wrap(topics.SLAM_GRAPH, stamp, graph))
+        topic, message = self.graph_sender.message(graph)
+        out.append(Envelope.wrap(topic, stamp, message))
         out.append(Envelope.wrap(topics.SLAM_SCAN, stamp, KeyframeScan(
             stamp, kf.key, poses[kf.key], kf.points.astype(np.float32))))
         whole, grid = self.occupancy.update(stamp, self.cfg.occupancy_whole_every)
