@@ -24,6 +24,20 @@ def _vmaps(out_dir: Path):  # type: ignore[no-untyped-def]
         yield env, int(seed), df
 
 
+def _well_localised(out_dir: Path) -> dict[tuple[str, int], tuple[int, float]]:
+    """Per prior (env, seed): its virtual map's observed cells and the share of them with log
+    det Sigma_v <= 0, with the experiment's prior Sigma_0."""
+    from vmnav.shared.analysis import well_localised
+    from vmnav.shared.config import load_config
+    from vmnav.shared.experiment import SETTINGS_FILE
+
+    settings = json.loads((out_dir / SETTINGS_FILE).read_text()).get("settings", {})
+    sigma = settings.get("config", {}).get("mapper", {}).get(
+        "prior_sigma_m", load_config().mapper.prior_sigma_m)
+    return {(env, seed): well_localised(vmap.logdet.to_numpy(), float(sigma))
+            for env, seed, vmap in _vmaps(out_dir)}
+
+
 def write_report(out_dir: Path, dest: Path, console: Console) -> list[Path]:
     from vmnav.cli.experiment_plots import plot_curves, plot_virtual_map
     from vmnav.shared.experiment import (
@@ -54,8 +68,13 @@ def write_report(out_dir: Path, dest: Path, console: Console) -> list[Path]:
                      uncertainty_mean=("uncertainty_mean", "mean"), rmse_m=("rmse_m", "mean"),
                      distance_m=("distance_m", "mean"), revisits=("revisits", "mean"))
                 .reset_index())
-    priors = prior_table([json.loads(p.read_text())
-                          for p in sorted((out_dir / PRIORS_DIR).glob("explore-*.json"))])
+    summaries = [json.loads(p.read_text())
+                 for p in sorted((out_dir / PRIORS_DIR).glob("explore-*.json"))]
+    shares = _well_localised(out_dir)
+    for sm in summaries:  # what the prior's virtual map knows well
+        sm["vm_observed_cells"], sm["vm_share_logdet_le0"] = shares.get(
+            (sm.get("env"), sm.get("seed")), (None, None))
+    priors = prior_table(summaries)
     for name, df in (("summary", summary), ("table1", table), ("planners", outcomes),
                      ("priors", priors)):
         for suffix, text in ((".csv", df.to_csv(index=False)), (".md", markdown(df))):

@@ -256,5 +256,7 @@ def vmap(
                      prior_logdet=4 * float(np.log(cfg.mapper.prior_sigma_m)))
     console.print(f"virtual map {vm.cov_xx.shape[1]} x {vm.cov_xx.shape[0]} cells of "
                   f"{vm.resolution_m:g} m from {len(graph.keys)} keyframes in "
-                  f"{built.wall_s:.2f} s; {built.observed_cells()} cells observed; wrote "
+                  f"{built.wall_s:.2f} s; {built.observed_cells()} cells observed, "
+                  f"{100 * built.well_localised_share():.0f} % of them with log det Sigma_v "
+                  "<= 0 (about 1 m or better); wrote "
                   f"{out_file} and {png}")

@@ -360,6 +360,17 @@ def mission_report(path: Path, allow_truncated: bool = False, run: RunData | Non
         loops_accepted=loops)
 
 
+def well_localised(logdet: np.ndarray, prior_sigma_m: float) -> tuple[int, float]:
+    """(cells the virtual map observed, the share of them with log det Sigma_v <= 0), of a
+    map's log det grid: log det <= 0 is a position uncertainty of about 1 m or better (det
+    Sigma_v <= 1 m^4). A cell never observed keeps the prior's log det, 4 log prior_sigma_m.
+    The share is NaN when no cell was observed."""
+    logdet = np.asarray(logdet, dtype=float)
+    observed = logdet < 4.0 * np.log(prior_sigma_m) - 1e-9
+    n = int(observed.sum())
+    return n, float((logdet[observed] <= 0.0).mean()) if n else float("nan")
+
+
 @dataclass
 class BuiltVirtualMap:
     """A virtual map built offline from the last slam/graph and slam/occupancy of a recording."""
@@ -372,8 +383,11 @@ class BuiltVirtualMap:
 
     def observed_cells(self) -> int:
         """Cells the map has observed: their uncertainty below the prior's."""
-        prior = np.log(self.config.mapper.prior_sigma_m**4)
-        return int((self.vm.logdet < prior - 1e-9).sum())
+        return well_localised(self.vm.logdet, self.config.mapper.prior_sigma_m)[0]
+
+    def well_localised_share(self) -> float:
+        """The share of the observed cells with log det Sigma_v <= 0 (`well_localised`)."""
+        return well_localised(self.vm.logdet, self.config.mapper.prior_sigma_m)[1]
 
     def write(self, out: Path, metadata: dict[str, dict[str, str]]) -> None:
         """A recording holding the map alone, on map/virtual as the mapper publishes it."""

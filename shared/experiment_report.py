@@ -129,14 +129,15 @@ PRIOR_COLUMNS = (
     "env", "seed", "keyframes", "loops_accepted", "graph_rmse_m", "slam_rmse_m",
     "dead_reckoning_rmse_m", "dr_over_graph", "graph_ate_m", "dead_reckoning_ate_m",
     "dr_over_graph_ate", "anchor_heading_error_deg", "anchor_floor_m", "worst_loop_error_m",
-    "mean_nees", "online_nees")
+    "mean_nees", "online_nees", "vm_observed_cells", "vm_share_logdet_le0")
 
 
 def prior_table(summaries: list[dict]):  # type: ignore[no-untyped-def,type-arg]
     """One row per prior exploration from its summary (OUT_DIR/priors/*.json): its SLAM
     against the truth and dead reckoning, raw and after the best rigid fit (ATE), and the
-    first keyframe's heading error with the RMSE it alone gives. A figure an older summary
-    lacks is NaN."""
+    first keyframe's heading error with the RMSE it alone gives, and its virtual map's
+    observed cells with the share of them with log det Sigma_v <= 0 (about 1 m or better). A
+    figure an older summary lacks is NaN."""
     import pandas as pd
 
     df = pd.DataFrame(summaries).reindex(columns=[c for c in PRIOR_COLUMNS

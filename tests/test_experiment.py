@@ -17,6 +17,7 @@ from pathlib import Path
 
 import numpy as np
 import pandas as pd
+import pyarrow.parquet as pq
 import pytest
 
 from vmnav.shared.experiment import (
@@ -142,6 +143,12 @@ def test_report_draws_figures_and_tables_from_the_tables(experiment, tmp_path):
         assert priors[key][0] == pytest.approx(stored[key]), key
     assert priors.dr_over_graph_ate[0] == pytest.approx(
         stored["dead_reckoning_ate_m"] / stored["graph_ate_m"])
+    # and what its virtual map knows well: the observed cells (below the prior's log det of
+    # 4 log 3) with log det <= 0
+    logdet = pq.read_table(out / "priors" / "explore-pool-0.vmap.parquet")["logdet"].to_numpy()
+    observed = logdet[logdet < 4 * np.log(3.0) - 1e-6]
+    assert priors.vm_observed_cells[0] == len(observed) > 0
+    assert priors.vm_share_logdet_le0[0] == pytest.approx((observed <= 0).mean())
     vm, sd = (trials[trials.planner == p].sort_values("seed") for p in ("vm", "sd"))
     assert summary.uncertainty_mean_ratio[0] == pytest.approx(
         vm.uncertainty_mean.mean() / sd.uncertainty_mean.mean())
