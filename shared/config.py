@@ -305,6 +305,11 @@ class SlamConfig(_Section):
     loop_min_same_side: float = Field(0.9, ge=0, le=1, description="share of a loop match's "
                                       "points whose surface both sensors see from the same "
                                       "side (opposite faces of a pier: no)")
+    loop_sigmas: Sigmas3 = Field(
+        (0.3, 0.3, 0.02), description="m, m, rad: the floor of a loop factor's noise, added "
+        "to its match's inflated covariance; the same as icp_sigmas (Bruce's heading, 0.02 "
+        "rad). The exp7 priors' accepted loops err by 1.7-2.0 deg rms in heading on the "
+        "marina and the fish farm, 0.9 on the bridge-tunnel")
     loop_covariance_inflation: float = Field(10.0, ge=1, description="match covariances "
                                              "(ICP and loops): sonar points are not "
                                              "independent: inflate the match covariance")

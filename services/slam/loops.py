@@ -111,7 +111,7 @@ class LoopParams:
     min_points: int
     min_same_side: float
     covariance_inflation: float
-    icp_sigmas: tuple[float, float, float]
+    floor_sigmas: tuple[float, float, float]
     odometry_sigmas: tuple[float, float, float]
     pcm_chi2: float
     pcm_min_clique: int
@@ -139,7 +139,7 @@ class LoopParams:
             rival_exclude_m=cfg.loop_rival_exclude_m, max_rival_ratio=cfg.loop_max_rival_ratio,
             min_fitness=cfg.loop_min_fitness, min_points=cfg.loop_min_points,
             min_same_side=cfg.loop_min_same_side,
-            covariance_inflation=cfg.loop_covariance_inflation, icp_sigmas=cfg.icp_sigmas,
+            covariance_inflation=cfg.loop_covariance_inflation, floor_sigmas=cfg.loop_sigmas,
             odometry_sigmas=cfg.odometry_sigmas, pcm_chi2=cfg.pcm_chi2,
             pcm_min_clique=cfg.pcm_min_clique, pcm_window=cfg.pcm_window,
             spread_over_ticks=cfg.loop_spread_over_ticks)
@@ -326,7 +326,7 @@ class LoopCloser:
         with sigma `free_sigma_m`."""
         p = self.p
         cov = registration.factor_covariance(source, target, match, p.icp_max_distance_m,
-                                             p.covariance_inflation, p.icp_sigmas, normals, tree)
+                                             p.covariance_inflation, p.floor_sigmas, normals, tree)
         x, y, th = match.pose
         if len(fixed) < 2:
             free = np.array([-fixed[0][1], fixed[0][0]])
