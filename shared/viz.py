@@ -29,7 +29,6 @@ import numpy as np
 from foxglove_schemas_protobuf.Color_pb2 import Color
 from foxglove_schemas_protobuf.FrameTransforms_pb2 import FrameTransforms
 from foxglove_schemas_protobuf.LinePrimitive_pb2 import LinePrimitive
-from foxglove_schemas_protobuf.Point3_pb2 import Point3
 from foxglove_schemas_protobuf.PoseInFrame_pb2 import PoseInFrame
 from foxglove_schemas_protobuf.PosesInFrame_pb2 import PosesInFrame
 from foxglove_schemas_protobuf.SceneEntity_pb2 import SceneEntity
@@ -52,17 +51,70 @@ _GOAL = Color(r=0.9, g=0.1, b=0.9, a=1.0)
 _ELLIPSE = Color(r=0.2, g=0.5, b=1.0, a=0.8)
 
 
-def _pts(xy: Iterable[Sequence[float]]) -> list[Point3]:
-    if isinstance(xy, np.ndarray):
-        xy = xy.tolist()  # Python floats at once, not one numpy scalar at a time
-    return [Point3(x=float(p[0]), y=float(p[1]), z=0.0) for p in xy]
+# Long runs of points and poses are written as protobuf wire bytes with numpy and parsed in
+# one call: building one Python message object per point was most of the views' cost. The
+# parsed message equals the one built field by field, so it serialises to the same bytes.
+_POINT3 = np.dtype([("tag", "u1"), ("len", "u1"), ("tx", "u1"), ("x", "<f8"), ("ty", "u1"),
+                    ("y", "<f8")])  # one LinePrimitive.points entry (field 5): Point3 x, y
+_POSE = np.dtype([("tag", "u1"), ("len", "u1"),
+                  ("tp", "u1"), ("lp", "u1"), ("tx", "u1"), ("x", "<f8"), ("ty", "u1"),
+                  ("y", "<f8"),
+                  ("to", "u1"), ("lo", "u1"), ("tz", "u1"), ("qz", "<f8"), ("tw", "u1"),
+                  ("qw", "<f8")])  # one PosesInFrame.poses entry (field 3): position x, y;
+#                                   orientation z, w
+
+
+def _varint(n: int) -> bytes:
+    out = bytearray()
+    while n > 0x7F:
+        out.append((n & 0x7F) | 0x80)
+        n >>= 7
+    out.append(n)
+    return bytes(out)
+
+
+def _points_field(xy: Iterable[Sequence[float]]) -> bytes:
+    """LinePrimitive.points (z = 0) as wire bytes."""
+    a = np.asarray(xy if isinstance(xy, np.ndarray) else list(xy), dtype=np.float64)
+    a = a.reshape(-1, a.shape[-1] if a.size else 2)
+    rec = np.empty(len(a), _POINT3)
+    rec["tag"], rec["len"], rec["tx"], rec["ty"] = 0x2A, 18, 0x09, 0x11
+    rec["x"], rec["y"] = a[:, 0], a[:, 1]
+    return rec.tobytes()
+
+
+def _poses_field(poses: np.ndarray) -> bytes:
+    """PosesInFrame.poses of (x, y, yaw) rows as wire bytes (as `_pose_xy_yaw` sets them)."""
+    rec = np.empty(len(poses), _POSE)
+    rec["tag"], rec["len"] = 0x1A, 40
+    rec["tp"], rec["lp"], rec["tx"], rec["ty"] = 0x0A, 18, 0x09, 0x11
+    rec["to"], rec["lo"], rec["tz"], rec["tw"] = 0x12, 18, 0x19, 0x21
+    rec["x"], rec["y"] = poses[:, 0], poses[:, 1]
+    rec["qz"], rec["qw"] = np.sin(poses[:, 2] / 2.0), np.cos(poses[:, 2] / 2.0)
+    return rec.tobytes()
+
+
+def _line_bytes(xy: Iterable[Sequence[float]], color: Color, kind: int,
+                thickness: float) -> bytes:
+    head = LinePrimitive(type=kind, thickness=thickness, color=color)
+    head.pose.orientation.w = 1.0
+    return head.SerializeToString() + _points_field(xy)
 
 
 def _line(xy: Iterable[Sequence[float]], color: Color, kind: int = LinePrimitive.LINE_STRIP,
           thickness: float = 0.3) -> LinePrimitive:
-    line = LinePrimitive(type=kind, thickness=thickness, color=color, points=_pts(xy))
-    line.pose.orientation.w = 1.0
-    return line
+    return LinePrimitive.FromString(_line_bytes(xy, color, kind, thickness))
+
+
+def _add_lines(entity: SceneEntity, lines: Sequence[np.ndarray], color: Color, kind: int,
+               thickness: float) -> None:
+    """entity.lines.append(_line(xy, ...)) for every xy of `lines`, in one parse."""
+    head = _line_bytes([], color, kind, thickness)
+    parts = []
+    for xy in lines:
+        body = head + _points_field(xy)
+        parts += [b"\x5a", _varint(len(body)), body]  # SceneEntity.lines, field 11
+    entity.MergeFromString(b"".join(parts))
 
 
 def _text(entity: SceneEntity, x: float, y: float, text: str, color: Color) -> None:
@@ -222,21 +274,18 @@ class Viz:
         g = self._graph_msg
         poses = PosesInFrame(frame_id=MAP)
         _set_stamp(poses, env.stamp_ns)
+        pose_rows = np.asarray(g.poses, dtype=float).reshape(-1, 3)
+        poses.MergeFromString(_poses_field(pose_rows))
         changed = False
-        lines = []
-        covs = np.asarray(g.covariances, dtype=float).reshape(-1, 3, 3)[:, :2, :2]
-        centres = np.asarray(g.poses, dtype=float).reshape(-1, 3)[:, :2]
-        for key, pose, xy in zip(g.keys, g.poses, np.round(ellipses_xy(centres, covs), 2),
-                                 strict=True):
-            _pose_xy_yaw(poses.poses.add(), *pose)
+        lines = np.round(ellipses_xy(pose_rows[:, :2], np.asarray(
+            g.covariances, dtype=float).reshape(-1, 3, 3)[:, :2, :2]), 2)
+        for key, xy in zip(g.keys, lines, strict=True):
             changed |= self._ellipses.get(key) != xy.tobytes()
             self._ellipses[key] = xy.tobytes()
-            lines.append(xy)
         out = [self._out(topics.VIZ_KEYFRAMES, env.stamp_ns, poses)]
         if changed:
             e = self._entity(env.stamp_ns, "ellipses")
-            for xy in lines:
-                e.lines.append(_line(xy, _ELLIPSE, LinePrimitive.LINE_LOOP, thickness=0.1))
+            _add_lines(e, lines, _ELLIPSE, LinePrimitive.LINE_LOOP, thickness=0.1)
             out.append(self._scene(env.stamp_ns, [e]))
         return out
 

@@ -197,3 +197,41 @@ def test_unknown_topic_names_the_known_ones():
 ])
 def test_topic_patterns_follow_zenoh_rules(pattern, topic, expected):
     assert topics.matches(pattern, topic) is expected
+
+
+def test_views_written_as_wire_bytes_equal_the_messages_built_field_by_field():
+    # shared/viz.py writes runs of points and poses as protobuf wire bytes; what it parses
+    # must be the message the Python API builds, to the byte, zeros and negative zeros included
+    from foxglove_schemas_protobuf.Color_pb2 import Color
+    from foxglove_schemas_protobuf.LinePrimitive_pb2 import LinePrimitive
+    from foxglove_schemas_protobuf.Point3_pb2 import Point3
+    from foxglove_schemas_protobuf.PosesInFrame_pb2 import PosesInFrame
+    from foxglove_schemas_protobuf.SceneEntity_pb2 import SceneEntity
+
+    from vmnav.shared import viz
+
+    rng = np.random.default_rng(3)
+    xy = np.round(rng.normal(0.0, 50.0, (30, 2)), 2)
+    xy[:4] = [[0.0, 0.0], [-0.0, 1.0], [2.0, -0.0], [1e300, -1e-300]]
+    color = Color(r=0.2, g=0.4, b=0.6, a=1.0)
+    built = LinePrimitive(type=LinePrimitive.LINE_LOOP, thickness=0.1, color=color,
+                          points=[Point3(x=float(x), y=float(y), z=0.0) for x, y in xy])
+    built.pose.orientation.w = 1.0
+    line = viz._line(xy, color, LinePrimitive.LINE_LOOP, 0.1)
+    assert line == built
+    assert line.SerializeToString(deterministic=True) == built.SerializeToString(
+        deterministic=True)
+    entity, by_api = SceneEntity(id="e"), SceneEntity(id="e")
+    viz._add_lines(entity, [xy, xy[:3], xy[:0]], color, LinePrimitive.LINE_LOOP, 0.1)
+    for part in (xy, xy[:3], xy[:0]):
+        by_api.lines.append(viz._line(part.tolist(), color, LinePrimitive.LINE_LOOP, 0.1))
+    assert entity.SerializeToString(deterministic=True) == by_api.SerializeToString(
+        deterministic=True)
+    poses = np.column_stack([xy, rng.uniform(-np.pi, np.pi, len(xy))])
+    poses[0, 2], poses[1, 2] = 0.0, np.pi
+    fast, slow = PosesInFrame(frame_id="map"), PosesInFrame(frame_id="map")
+    fast.MergeFromString(viz._poses_field(poses))
+    for x, y, yaw in poses.tolist():
+        m._pose_xy_yaw(slow.poses.add(), x, y, yaw)
+    assert fast.SerializeToString(deterministic=True) == slow.SerializeToString(
+        deterministic=True)
