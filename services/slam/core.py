@@ -102,6 +102,7 @@ class Slam:
         self.pending = Pending()
         self.icp_accepted = 0
         self.marginals: dict[int, np.ndarray] = {}
+        self._cov_tuples: dict[int, tuple[np.ndarray, tuple[float, ...]]] = {}
         self._odo_cov = np.diag(np.square(cfg.odometry_sigmas))
         self.first_key = 0  # keyframes before it come from the prior
         # the pass over old marginals after a loop closure: the next key it recomputes (-1:
@@ -324,7 +325,7 @@ class Slam:
         graph = PoseGraph(
             keys=keys, stamps_ns=tuple(k.stamp_ns for k in self.keyframes),
             poses=tuple(poses[k] for k in keys),
-            covariances=tuple(_cov9(self.marginals[k]) for k in keys),
+            covariances=tuple(self._cov_tuple(k) for k in keys),
             factors=tuple(self.backend.factors), loops_rejected=self.loops.rejected)
         stamp = kf.stamp_ns
         topic, message = self.graph_sender.message(graph)
@@ -334,6 +335,15 @@ class Slam:
         whole, grid = self.occupancy.update(stamp, self.cfg.occupancy_whole_every)
         out.append(Envelope.wrap(topics.SLAM_OCCUPANCY if whole else topics.SLAM_OCCUPANCY_PATCH,
                                  stamp, grid))
+
+    def _cov_tuple(self, key: int) -> tuple[float, ...]:
+        """Keyframe `key`'s marginal as the message's 9 floats, made again only when the
+        marginal was recomputed (the arrays are replaced, never changed in place)."""
+        cov = self.marginals[key]
+        held = self._cov_tuples.get(key)
+        if held is None or held[0] is not cov:
+            held = self._cov_tuples[key] = (cov, _cov9(cov))
+        return held[1]
 
     def _pose_estimate(self) -> PoseEstimate | None:
         if len(self.keyframes) == self.first_key:

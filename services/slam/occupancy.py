@@ -135,8 +135,17 @@ class DeformableOccupancy:
         if len(local) == 0:
             return local.astype(np.float32).reshape(0, 2)
         ij = np.floor(local / self.res).astype(np.int64)
-        key = np.unique((ij[:, 0] << 32) + (ij[:, 1] & 0xFFFFFFFF))  # 1-D keys: a fast unique
-        cells = np.column_stack([key >> 32, (key & 0xFFFFFFFF).astype(np.int32)])
+        # the distinct cells, marked in a raster of the points' extent (a sonar fan: linear
+        # in the points where a sort was not); ordered as sorted (row, col) keys with the
+        # columns as unsigned 32-bit numbers, the order this had when it sorted them
+        lo = ij.min(axis=0)
+        span = ij.max(axis=0) - lo + 1
+        mark = np.zeros(int(span[0]) * int(span[1]), bool)
+        mark[(ij[:, 0] - lo[0]) * span[1] + (ij[:, 1] - lo[1])] = True
+        flat = np.flatnonzero(mark)
+        rows, cols = flat // span[1] + lo[0], flat % span[1] + lo[1]
+        order = np.lexsort((cols < 0, rows))  # within a row: columns >= 0, then < 0
+        cells = np.column_stack([rows[order], cols[order]])
         return ((cells + 0.5) * self.res).astype(np.float32)
 
     def move(self, poses: dict[int, tuple[float, float, float]], tolerance_m: float,
