@@ -308,8 +308,9 @@ class SlamConfig(_Section):
     loop_sigmas: Sigmas3 = Field(
         (0.3, 0.3, 0.02), description="m, m, rad: the floor of a loop factor's noise, added "
         "to its match's inflated covariance; the same as icp_sigmas (Bruce's heading, 0.02 "
-        "rad). The exp7 priors' accepted loops err by 1.7-2.0 deg rms in heading on the "
-        "marina and the fish farm, 0.9 on the bridge-tunnel")
+        "rad). Measured on the nine built-in priors' loops: heading errors 0.7-1.8 deg rms, "
+        "0.64-1.39 times their factors' sigma (about honest); a 2 deg floor made them "
+        "0.37-0.79 (underconfident) and moved graph NEES by less than 0.4")
     loop_covariance_inflation: float = Field(10.0, ge=1, description="match covariances "
                                              "(ICP and loops): sonar points are not "
                                              "independent: inflate the match covariance")
