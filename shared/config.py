@@ -344,9 +344,10 @@ class SlamConfig(_Section):
                                    "keyframes changed), what changed on slam/graph_patch at "
                                    "the others; 1: whole always")
     occupancy_whole_every: int = Field(20, ge=1, description="keyframes: the whole grid goes "
-                                       "out on slam/occupancy at every this many (and when "
-                                       "most of it changed), the changed cells on "
-                                       "slam/occupancy_patch at the others; 1: whole always")
+                                       "out on slam/occupancy at every this many, the changed "
+                                       "cells on slam/occupancy_patch at the others (the "
+                                       "window holding them, -1 where unchanged); 1: whole "
+                                       "always")
 
 
 class MapperConfig(_Section):

@@ -507,9 +507,12 @@ class OccupancyGrid(ProtoMessage):
         """This grid with `patch` written over it, grown to cover both, stamped as the patch.
 
         A patch (`slam/occupancy_patch`) is a window of the grid on the same cell lattice: every
-        cell that changed since the previous message lies inside it, and every cell of it is
-        the new value. An empty patch (no cell changed) leaves the cells as they are. The result
-        is a new grid: a grid once received is never changed."""
+        cell that changed since the previous message lies inside it with its new value, and
+        every other cell of it is -1 (a cell once observed never becomes unknown again, so -1
+        cannot be a change). Patches written before that rule hold every cell of the window,
+        and read the same way: their -1 cells were unknown before them too. An empty patch
+        (no cell changed) leaves the cells as they are. The result is a new grid: a grid once
+        received is never changed."""
         if patch.occupancy.size == 0:
             return dataclasses.replace(self, stamp_ns=patch.stamp_ns)
         if self.occupancy.size == 0:
@@ -525,7 +528,8 @@ class OccupancyGrid(ProtoMessage):
         hi_r, hi_c = max(rows, r0 + prow), max(cols, c0 + pcol)
         grid = np.full((hi_r - lo_r, hi_c - lo_c), -1, np.int8)
         grid[-lo_r:rows - lo_r, -lo_c:cols - lo_c] = self.occupancy
-        grid[r0 - lo_r:r0 - lo_r + prow, c0 - lo_c:c0 - lo_c + pcol] = patch.occupancy
+        np.copyto(grid[r0 - lo_r:r0 - lo_r + prow, c0 - lo_c:c0 - lo_c + pcol], patch.occupancy,
+                  where=patch.occupancy != -1)
         # where the grid grows, its edge is the patch's: origins copied, never recomputed
         origin = (patch.origin_xy[0] if c0 < 0 else self.origin_xy[0],
                   patch.origin_xy[1] if r0 < 0 else self.origin_xy[1])

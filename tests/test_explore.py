@@ -53,7 +53,8 @@ def test_exploration_publishes_pose_graph_scans_and_map(runs):
     path = runs / "zenoh.mcap"
     counts = {c.topic: c.count for c in inspect(path).channels}
     assert counts["slam/pose"] >= 890  # every tick once the first keyframe exists
-    # the graph and the map once per keyframe: whole every 20th (and when most of it changed)
+    # the graph and the map once per keyframe: whole every 20th (the graph also when most of it
+    # changed)
     keyframes = counts["slam/scan"]
     assert counts["slam/graph"] + counts.get("slam/graph_patch", 0) == keyframes > 15
     assert counts["slam/occupancy"] + counts["slam/occupancy_patch"] == keyframes

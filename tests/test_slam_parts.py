@@ -310,18 +310,29 @@ def test_patches_add_up_to_the_whole_grid_at_every_keyframe(base):
             occ.add(k, poses[k], rng.uniform(0, 12, (400, 2)), rng.uniform(0, 12, (40, 2)))
         whole, grid = occ.update(1000 + k, whole_every=7)
         kinds.append(whole)
-        held = grid if whole else held.patched(grid)
+        before, held = held, grid if whole else held.patched(grid)
         expect = occ.message(1000 + k)
         assert held.stamp_ns == expect.stamp_ns
         assert held.origin_xy == expect.origin_xy, k
         np.testing.assert_array_equal(held.occupancy, expect.occupancy)
-        if not whole:
-            assert grid.occupancy.size < expect.occupancy.size / 2
+        if not whole and grid.occupancy.size:
+            # a patch sends the changed cells only, the rest of its window -1
+            sent = grid.occupancy != -1
+            assert 0 < sent.sum() < expect.occupancy.size / 2
+            r = int(round((grid.origin_xy[1] - before.origin_xy[1]) / 0.2))
+            c = int(round((grid.origin_xy[0] - before.origin_xy[0]) / 0.2))
+            old = np.full(grid.occupancy.shape, -1, np.int8)
+            rr, cc = np.nonzero(np.ones_like(sent))
+            inside = ((rr + r >= 0) & (rr + r < before.occupancy.shape[0]) & (cc + c >= 0)
+                      & (cc + c < before.occupancy.shape[1]))
+            old[rr[inside], cc[inside]] = before.occupancy[rr[inside] + r, cc[inside] + c]
+            assert (grid.occupancy[sent] != old[sent]).all()
         if k == 13:
             assert not whole and grid.occupancy.size == 0
-    # the first is whole, then one at least every 7th (also when a loop moved most of the map)
+    # the first is whole, then one every 7th; a loop closure that moves most of the map is a
+    # patch too
     runs = "".join("W" if w else "p" for w in kinds).split("W")
-    assert kinds[0] and max(map(len, runs)) == 6 and sum(kinds) < len(kinds) / 2
+    assert kinds[0] and max(map(len, runs)) == 6 and sum(kinds) == 4
 
 
 def test_a_patch_on_another_lattice_is_refused():

@@ -186,12 +186,14 @@ class DeformableOccupancy:
         return self._grid(stamp_ns, r0, c0, percent)
 
     def update(self, stamp_ns: int, whole_every: int) -> tuple[bool, OccupancyGrid]:
-        """What to publish at a keyframe: (True, `message`) at the first keyframe, every
-        `whole_every`-th one, and when the changed cells span half the observed grid or more;
-        else (False, the smallest window holding every cell changed since the last
-        publication, empty when none did). Patching the previous messages with it gives
-        `message` exactly (`OccupancyGrid.patched`): the observed part only grows, so a
-        newly seen cell is a changed one."""
+        """What to publish at a keyframe: (True, `message`) at the first keyframe and every
+        `whole_every`-th one; else (False, the smallest window holding every cell changed
+        since the last publication, its unchanged cells -1; empty when none changed).
+        Patching the previous messages with it gives `message` exactly
+        (`OccupancyGrid.patched`): the observed part only grows, so a newly seen cell is a
+        changed one, and a changed cell is never -1. A loop closure that moves most submaps
+        changes cells all over the grid: its window is the grid's size, but mostly -1, which
+        compresses like the cells it changed."""
         window = self._observed_update()
         empty = np.zeros((0, 0), np.int8)
         if window is None:
@@ -207,9 +209,10 @@ class DeformableOccupancy:
         if not due:
             a, b = int(ch_rows[0]), int(ch_rows[-1]) + 1
             c, d = int(ch_cols[0]), int(ch_cols[-1]) + 1
-            if 2 * (b - a) * (d - c) < percent.size:
-                self._since_whole += 1
-                return False, self._grid(stamp_ns, r0 + a, c0 + c, percent[a:b, c:d].copy())
+            cells = percent[a:b, c:d].copy()
+            cells[~changed[a:b, c:d]] = -1
+            self._since_whole += 1
+            return False, self._grid(stamp_ns, r0 + a, c0 + c, cells)
         self._since_whole = 0
         return True, self._grid(stamp_ns, r0, c0, percent)
 
