@@ -125,7 +125,7 @@ def bench_bus(ticks: int, repeats: int, messages: int, console: Console) -> dict
         table.add_row(f"throughput {key}: msgs/s", f"{results[f'throughput_{key}_msgs_per_s']:.0f}")
         table.add_row(f"throughput {key}: MB/s", f"{results[f'throughput_{key}_mb_per_s']:.1f}")
         table.add_row(f"median latency {key}: ms", f"{results[f'latency_{key}_ms']:.2f}")
-    Console().print(table)
+    console.print(table)
     return results
 
 
@@ -184,7 +184,7 @@ def bench_sim(world: str, sim_seconds: float, repeats: int, console: Console) ->
     table.add_row("real-time factor, full sim (one core)", f"{results['real_time_factor']:.0f}x")
     table.add_row("vehicle RK4 steps/s", f"{results['vehicle_steps_per_s']:.0f}")
     table.add_row("sonar images/s", f"{results['sonar_images_per_s']:.0f}")
-    Console().print(table)
+    console.print(table)
     return results
 
 
@@ -255,7 +255,7 @@ def bench_mapper(worlds: list[str], repeats: int, console: Console) -> dict[str,
             results[name] = {"keyframes": len(g.keys), "cells": int(vm.cov_xx.size),
                              "build_s": med}
             table.add_row(name, str(len(g.keys)), str(vm.cov_xx.size), f"{med:.3f}")
-    Console().print(table)
+    console.print(table)
     return results
 
 
@@ -345,7 +345,7 @@ def bench_slam(world: str, laps: int, console: Console) -> dict[str, Any]:
             "median_ms", "p99_ms", "loop_stage_p99_ms", "with_loop_median_ms",
             "with_loop_p99_ms", "map_median_ms", "map_p99_ms")))
     if table.row_count:
-        Console().print(table)
+        console.print(table)
     if missing:
         console.print(f"{', '.join(missing)} keyframes: not reached ({len(ms)} keyframes; "
                       "more --laps)")
@@ -443,7 +443,7 @@ def bench_planner(worlds: list[str], positions: int, console: Console) -> dict[s
                           *(_ms(row[k]) for k in ("utility_ms_median", "utility_ms_p90",
                                                   "utility_cpu_ms_median", "utility_cpu_ms_p90",
                                                   "astar_ms_median")))
-    Console().print(table)
+    console.print(table)
     return results
 
 

@@ -174,5 +174,5 @@ def bench_mission(world: str, goal: int, prior: Path, runners: list[str], repeat
         table.add_row(runner, f"{m['startup_s']:.1f}", f"{m['first_tick_s']:.1f}",
                       f"{m['rtf']:.1f}", f"{m['wall_s']:.0f}",
                       f"{m['sim_s']:.0f}", f"{m['peak_pss_mib']:.0f}", f"{m['peak_rss_mib']:.0f}")
-    Console().print(table)
+    console.print(table)
     return results

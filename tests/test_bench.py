@@ -10,14 +10,14 @@ from .conftest import run_cli
 
 def test_bench_sim_reports_its_figures():
     proc = run_cli("bench", "sim", "--repeats", "1", "--sim-seconds", "2", "--json", check=True)
-    figures = json.loads(proc.stdout.strip().splitlines()[-1])
+    figures = json.loads(proc.stdout)  # stdout is the JSON alone
     assert figures["real_time_factor"] > 0 and figures["sonar_images_per_s"] > 0
 
 
 def test_bench_bus_reports_its_figures():
     proc = run_cli("bench", "bus", "--ticks", "30", "--repeats", "1", "--messages", "50",
                    "--json", timeout=300, check=True)
-    figures = json.loads(proc.stdout.strip().splitlines()[-1])
+    figures = json.loads(proc.stdout)  # stdout is the JSON alone
     for key in ("ticks_per_s_inproc", "ticks_per_s_zenoh", "throughput_1kb_msgs_per_s",
                 "throughput_100kb_mb_per_s", "latency_1kb_ms"):
         assert figures[key] > 0
@@ -33,7 +33,7 @@ def test_bench_slam_explores_when_needed_and_times_keyframes(tmp_path):
     proc = subprocess.run([*VMNAV, "bench", "slam", "--world", str(pool), "--laps", "1",
                            "--json"], capture_output=True, text=True, timeout=600, cwd=tmp_path)
     assert proc.returncode == 0, proc.stderr
-    figures = json.loads(proc.stdout.strip().splitlines()[-1])
+    figures = json.loads(proc.stdout)  # stdout is the JSON alone
     assert figures["keyframes"] > 20
     assert (tmp_path / "recordings" / "explore-pool-0.mcap").exists()
 
@@ -45,7 +45,7 @@ def test_bench_planner_times_utility_and_astar_per_replan(tmp_path):
     proc = run_cli("bench", "planner", "--world", str(pool), "--positions", "3", "--json",
                    timeout=600, cwd=tmp_path)
     assert proc.returncode == 0, proc.stderr
-    figures = json.loads(proc.stdout.strip().splitlines()[-1])["pool"]
+    figures = json.loads(proc.stdout)["pool"]  # stdout is the JSON alone
     assert set(figures) == {"em", "vm", "vm-rel", "sd"}  # the paper's Table I, and vm-rel
     assert all(row["replans"] == 9 for row in figures.values())  # 3 positions x 3 goals
     assert figures["sd"]["candidates_median"] == 1 < figures["vm"]["candidates_median"]

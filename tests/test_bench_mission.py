@@ -23,7 +23,7 @@ def test_bench_mission_reports_both_runners_and_all_processes(tmp_path):
     proc = run_cli("bench", "mission", "--world", POOL, "--goal", "2", "--prior", str(prior),
                    "--repeats", "1", "--max-sim-time", "12", "--json", timeout=600, cwd=tmp_path)
     assert proc.returncode == 0, proc.stderr
-    figures = json.loads(proc.stdout.strip().splitlines()[-1])
+    figures = json.loads(proc.stdout)  # stdout is the JSON alone
     services = len(graph("mission"))
     for runner, processes in (("zenoh", 1 + services), ("inproc", 1)):  # launcher + services
         m = figures[runner]
