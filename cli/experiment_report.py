@@ -73,7 +73,7 @@ def write_report(out_dir: Path, dest: Path, console: Console) -> list[Path]:
     shares = _well_localised(out_dir)
     for sm in summaries:  # what the prior's virtual map knows well
         sm["vm_observed_cells"], sm["vm_share_logdet_le0"] = shares.get(
-            (sm.get("env"), sm.get("seed")), (None, None))
+            (sm.get("env"), sm.get("seed")), (None, float("nan")))
     priors = prior_table(summaries)
     for name, df in (("summary", summary), ("table1", table), ("planners", outcomes),
                      ("priors", priors)):

@@ -56,7 +56,8 @@ def plot(
 
 
 def _loop_closures(file: Path, allow_truncated: bool):  # type: ignore[no-untyped-def]
-    """The last slam/graph's keyframe positions and its loop factors' key pairs, if any."""
+    """The last graph's keyframe positions (its patches applied) and its loop factors' key
+    pairs, if any."""
     from vmnav.shared import graph_feed
     from vmnav.shared.recording import iter_envelopes
 

@@ -225,7 +225,7 @@ def vmap(
                                              + _dflt("the --out file with .png"))] = None,
     force: ForceOpt = False,
 ) -> None:
-    """Build the virtual map from the last slam/graph and slam/occupancy of a recording, write
+    """Build the virtual map from the last graph and occupancy grid of a recording, write
     it as a recording with map/virtual, and draw it."""
     import numpy as np
 
@@ -254,9 +254,10 @@ def vmap(
         world = None
     plot_virtual_map(vm, world, np.array(graph.poses)[:, :2], png,
                      prior_logdet=4 * float(np.log(cfg.mapper.prior_sigma_m)))
+    observed, share = built.observed_cells(), built.well_localised_share()
+    share = (f", {100 * share:.0f} % of them with log det Sigma_v <= 0 (about 1 m or better)"
+             if observed else "")
     console.print(f"virtual map {vm.cov_xx.shape[1]} x {vm.cov_xx.shape[0]} cells of "
                   f"{vm.resolution_m:g} m from {len(graph.keys)} keyframes in "
-                  f"{built.wall_s:.2f} s; {built.observed_cells()} cells observed, "
-                  f"{100 * built.well_localised_share():.0f} % of them with log det Sigma_v "
-                  "<= 0 (about 1 m or better); wrote "
+                  f"{built.wall_s:.2f} s; {observed} cells observed{share}; wrote "
                   f"{out_file} and {png}")

@@ -373,7 +373,8 @@ def well_localised(logdet: np.ndarray, prior_sigma_m: float) -> tuple[int, float
 
 @dataclass
 class BuiltVirtualMap:
-    """A virtual map built offline from the last slam/graph and slam/occupancy of a recording."""
+    """A virtual map built offline from the last graph and occupancy grid of a recording (their
+    patches applied)."""
 
     vm: Any  # messages.VirtualMap
     graph: Any  # messages.PoseGraph it was built from
@@ -402,8 +403,8 @@ class BuiltVirtualMap:
 
 
 def build_virtual_map(path: Path) -> BuiltVirtualMap:
-    """The virtual map of the last slam/graph and slam/occupancy of the recording at `path`,
-    with the mapper parameters of its config (`vmnav vmap`)."""
+    """The virtual map of the last graph and occupancy grid (patches applied) of the recording
+    at `path`, with the mapper parameters of its config (`vmnav vmap`)."""
     import time
 
     from vmnav.services.mapper.builder import build

@@ -4,7 +4,8 @@ each Dask task does, and the tables the results live in.
 What travels to a worker is bytes, never a path on the client's disk (see `vmnav experiment`'s
 section in the README): the world file's text when the env is a file, the resolved config as
 JSON, and the prior. A prior task explores on a worker and sends back a slim prior (the
-last `slam/graph`, every `slam/scan`, the last `slam/occupancy`: all a mission reads of it); each
+last graph, every `slam/scan`, the last occupancy grid, patches applied: all a mission reads
+of it); each
 trial task receives those bytes as a Dask dependency (moved once to each worker that needs them)
 and caches them in a file of the worker's temporary directory named by their digest. Workers
 therefore need vmnav installed and nothing else: no shared storage. Only the client writes

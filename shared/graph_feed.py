@@ -3,10 +3,12 @@
 At a keyframe SLAM publishes either the whole graph on `slam/graph` or, on `slam/graph_patch`,
 what changed since its previous graph message: the keyframes that are new or whose pose or
 marginal changed, and the factors added since (`PoseGraph.patch_since`). Between loop closures
-that is the new keyframe, a few marginals and two factors, where the whole graph of a 700-keyframe
-prior is half a megabyte of JSON. Every consumer follows both and holds the graph a whole message
-would give (`PoseGraph.patched`); recordings older than the patches carry whole graphs only and
-read the same way. docs/DESIGN.md, "Topics and messages".
+that is the new keyframe, the 30 recent marginals SLAM recomputes (`slam.marginals_recent`) and
+a factor or two, where the whole graph of a 700-keyframe prior is half a megabyte of JSON. A
+graph whose keyframes changed by half or more goes out whole: a loop closure, and every graph
+of an exploration's first 60 or so keyframes. Every consumer follows both and holds the graph a
+whole message would give (`PoseGraph.patched`); recordings older than the patches carry whole
+graphs only and read the same way. docs/DESIGN.md, "Topics and messages".
 """
 
 from __future__ import annotations

@@ -97,7 +97,8 @@ def read_exploration(path: Path, scans: bool = True) -> ExplorationMap:
             occupancy = occupancy_feed.follow(occupancy, env)
     if last is not None and last.topic != topics.SLAM_GRAPH and graph is not None:
         # the last graph whole, as the patches after the last whole one made it
-        last = Envelope(topics.SLAM_GRAPH, last.stamp_ns, graph.encode(), last.publisher)
+        last = Envelope(topics.SLAM_GRAPH, last.stamp_ns, graph.encode(), last.publisher,
+                        last.seq)
     return ExplorationMap(last if graph is not None else None, kept, occupancy)
 
 

@@ -12,7 +12,8 @@ the recorder, and the live server, derive from what they receive:
 | `viz/keyframes` | foxglove.PosesInFrame | `slam/graph` and its patches |
 | `viz/error` | vmnav.EstimateError (JSON) | `slam/pose` against the last `sim/truth` |
 | `viz/scene` | foxglove.SceneUpdate | the world's structures (once), `mission/goal`, |
-| | | `planner/path`, `planner/candidates` (with utilities), `slam/graph` (95 % ellipses) |
+| | | `planner/path`, `planner/candidates` (with utilities), `slam/graph` and its patches |
+| | | (95 % ellipses) |
 
 Each SceneUpdate carries only the entities that changed (ids `structures`, `goal`, `path`,
 `candidates`, `ellipses`), so a viewer keeps the rest. The derivation is a pure function of the
@@ -36,7 +37,13 @@ from foxglove_schemas_protobuf.SceneUpdate_pb2 import SceneUpdate
 
 from vmnav.shared import graph_feed, topics
 from vmnav.shared.bus import Envelope
-from vmnav.shared.messages import SONAR_FRAME, EstimateError, _pose_xy_yaw, _set_stamp
+from vmnav.shared.messages import (
+    SONAR_FRAME,
+    EstimateError,
+    MessageError,
+    _pose_xy_yaw,
+    _set_stamp,
+)
 
 MAP, BASE = "map", "base_link"
 CHI2_2DOF_95 = 5.991  # chi-square 0.95 quantile, 2 degrees of freedom: the 95 % ellipse
@@ -265,7 +272,10 @@ class Viz:
         return [self._scene(env.stamp_ns, [e])]
 
     def _graph(self, env: Envelope) -> list[Envelope]:
-        self._graph_msg = graph_feed.follow(self._graph_msg, env)
+        try:
+            self._graph_msg = graph_feed.follow(self._graph_msg, env)
+        except MessageError:  # a patch after a gap (the live view drops the oldest messages
+            self._graph_msg = None  # when it falls behind): wait for the next whole graph
         if self._graph_msg is None or (self._last_graph_ns is not None
                                        and env.stamp_ns - self._last_graph_ns
                                        < self.graph_period_ns):

@@ -10,7 +10,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from vmnav.shared import topics
+from vmnav.shared import graph_feed, topics
 from vmnav.shared.analysis import mission_report
 from vmnav.shared.config import load_config
 from vmnav.shared.recording import inspect, iter_envelopes, payload_digest
@@ -74,7 +74,7 @@ def test_mission_records_the_planner_and_follows_it(missions):
     assert report.rmse_m < 5.0 and report.distance_m > 50.0
     # the first slam/graph holds the prior's keyframes and the mission's first
     first = next(e for e in iter_envelopes(path) if e.topic == topics.SLAM_GRAPH).decode()
-    prior_graph = [e for e in iter_envelopes(path) if e.topic == topics.SLAM_GRAPH]
+    prior_graph = [e for e in iter_envelopes(path) if e.topic in graph_feed.TOPICS]
     assert len(first.keys) > 20 and len(prior_graph) > 5
 
 

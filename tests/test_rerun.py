@@ -100,6 +100,9 @@ def test_rerun_of_slam_with_another_icp_noise_says_where_outputs_start_to_differ
     summary = _summary(proc)
     assert not summary["identical"]
     by_topic = {t["topic"]: t for t in summary["topics"]}
+    # the pool's 30 keyframes are all recent ones (their marginals recomputed at every
+    # keyframe): every graph goes out whole, so slam/graph alone shows where the graph diverges
+    assert topics.SLAM_GRAPH_PATCH not in by_topic
     starts = {}
     for topic in (topics.SLAM_POSE, topics.SLAM_GRAPH):
         t = by_topic[topic]

@@ -26,15 +26,15 @@ def em_params(config: VmnavConfig) -> EmParams:
     from vmnav.services.planner.em import EmParams
 
     slam, sonar, em, pc = config.slam, config.sim.sonar, config.em, config.planner
-    icp = np.diag(np.square(slam.icp_sigmas))
+    icp, loop = np.diag(np.square(slam.icp_sigmas)), np.diag(np.square(slam.loop_sigmas))
     return EmParams(
         alpha_per_m=pc.alpha_per_m, step_m=pc.utility_step_m,
         keyframe_distance_m=slam.keyframe_distance_m,
         keyframe_angle_rad=math.radians(slam.keyframe_angle_deg),
         odometry_cov=np.diag(np.square(slam.odometry_sigmas)), icp_cov=icp,
-        # the SLAM's loop noise is this floor plus the match's own covariance, which only ICP
+        # the SLAM's loop noise is its floor plus the match's own covariance, which only ICP
         # on real scans gives
-        loop_cov=icp, heading_sigma_rad=slam.heading_sigma_rad,
+        loop_cov=loop, heading_sigma_rad=slam.heading_sigma_rad,
         loop_search_radius_m=slam.loop_search_radius_m,
         loop_min_separation=slam.loop_min_separation,
         loop_max_heading_rad=math.radians(slam.loop_max_heading_deg),
