@@ -92,3 +92,17 @@ def test_factors_that_do_not_extend_the_previous_ones_go_out_whole():
     rewritten = rewritten.model_copy(update={"factors": rewritten.factors[1:]})
     assert sender.message(rewritten)[0] == topics.SLAM_GRAPH
     assert sender.message(_graph(22))[0] == topics.SLAM_GRAPH  # factors shrank then grew
+
+
+def test_the_views_wait_for_the_next_whole_graph_after_a_gap():
+    # the live view drops the oldest messages when it falls behind: a patch that does not
+    # follow must not stop it, and the next whole graph brings the views back
+    from vmnav.shared.viz import Viz
+
+    viz = Viz(None, 100_000_000, 0)
+    first = viz.feed([Envelope(topics.SLAM_GRAPH, 1, _graph(10).encode())])
+    assert any(e.topic == topics.VIZ_KEYFRAMES for e in first)
+    skipped = _graph(12).patch_since(_graph(11))  # the patch to 11 was lost
+    assert viz.feed([Envelope(topics.SLAM_GRAPH_PATCH, 2, skipped.encode())]) == []
+    again = viz.feed([Envelope(topics.SLAM_GRAPH, 3, _graph(13).encode())])
+    assert any(e.topic == topics.VIZ_KEYFRAMES for e in again)
