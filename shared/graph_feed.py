@@ -15,7 +15,7 @@ from __future__ import annotations
 
 from collections.abc import Iterable
 
-from vmnav.shared import topics
+from vmnav.shared import feed, topics
 from vmnav.shared.bus import Envelope
 from vmnav.shared.messages import PoseGraph
 
@@ -23,13 +23,8 @@ TOPICS = (topics.SLAM_GRAPH, topics.SLAM_GRAPH_PATCH)
 
 
 def follow(current: PoseGraph | None, env: Envelope) -> PoseGraph | None:
-    """The graph after `env` (a message of one of `TOPICS`). A patch with no graph before it
-    (a recording that starts late) leaves nothing to patch: the graph stays unknown until the
-    next whole one."""
-    graph: PoseGraph = env.decode()
-    if env.topic == topics.SLAM_GRAPH:
-        return graph
-    return None if current is None else current.patched(graph)
+    """The graph after `env` (a message of one of `TOPICS`; `feed.follow`)."""
+    return feed.follow(topics.SLAM_GRAPH, current, env)
 
 
 def last(envs: Iterable[Envelope]) -> tuple[PoseGraph, int] | None:

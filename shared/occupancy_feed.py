@@ -9,7 +9,7 @@ patches carry whole grids only and read the same way. docs/DESIGN.md, "Topics an
 
 from __future__ import annotations
 
-from vmnav.shared import topics
+from vmnav.shared import feed, topics
 from vmnav.shared.bus import Envelope
 from vmnav.shared.messages import OccupancyGrid
 
@@ -17,11 +17,6 @@ TOPICS = (topics.SLAM_OCCUPANCY, topics.SLAM_OCCUPANCY_PATCH)
 
 
 def follow(current: OccupancyGrid | None, env: Envelope) -> OccupancyGrid | None:
-    """The grid after `env` (a message of one of `TOPICS`). A patch with no grid before it (a
-    recording that starts late) leaves nothing to patch: the grid stays unknown until the next
-    whole one."""
-    grid: OccupancyGrid = env.decode()
-    if env.topic == topics.SLAM_OCCUPANCY:
-        return grid
-    return None if current is None else current.patched(grid)
+    """The grid after `env` (a message of one of `TOPICS`; `feed.follow`)."""
+    return feed.follow(topics.SLAM_OCCUPANCY, current, env)
 
