@@ -44,14 +44,15 @@ class Mapper:
             self._ahead = (self.graph, self.occupancy, vmap, time.perf_counter() - wall0)
 
     def step(self, t_ns: int, inbox: Sequence[Envelope]) -> list[Envelope]:
+        if self.built and not self.rebuild:
+            return []  # built once for the run: no later graph or map changes it
         fresh = False
         for env in inbox:
             if env.topic in graph_feed.TOPICS:
                 self.graph, fresh = graph_feed.follow(self.graph, env), True
             elif env.topic in occupancy_feed.TOPICS:
                 self.occupancy = occupancy_feed.follow(self.occupancy, env)
-        if self.graph is None or self.occupancy is None or (self.built and not
-                                                            (self.rebuild and fresh)):
+        if self.graph is None or self.occupancy is None or (self.built and not fresh):
             return []
         ahead, self._ahead = self._ahead, None
         if ahead is not None and ahead[0] is self.graph and ahead[1] is self.occupancy:
