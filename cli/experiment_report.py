@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 from pathlib import Path
+from typing import Any
 
 from rich.console import Console
 
@@ -24,9 +25,10 @@ def _vmaps(out_dir: Path):  # type: ignore[no-untyped-def]
         yield env, int(seed), df
 
 
-def _well_localised(out_dir: Path) -> dict[tuple[str, int], tuple[int, float]]:
-    """Per prior (env, seed): its virtual map's observed cells and the share of them with log
-    det Sigma_v <= 0, with the experiment's prior Sigma_0."""
+def _well_localised(out_dir: Path, vmaps: list[tuple[str, int, Any]]
+                    ) -> dict[tuple[str, int], tuple[int, float]]:
+    """Per prior (env, seed) of `vmaps` (`_vmaps`): its virtual map's observed cells and the
+    share of them with log det Sigma_v <= 0, with the experiment's prior Sigma_0."""
     from vmnav.shared.analysis import well_localised
     from vmnav.shared.config import load_config
     from vmnav.shared.experiment import SETTINGS_FILE
@@ -35,7 +37,7 @@ def _well_localised(out_dir: Path) -> dict[tuple[str, int], tuple[int, float]]:
     sigma = settings.get("config", {}).get("mapper", {}).get(
         "prior_sigma_m", load_config().mapper.prior_sigma_m)
     return {(env, seed): well_localised(vmap.logdet.to_numpy(), float(sigma))
-            for env, seed, vmap in _vmaps(out_dir)}
+            for env, seed, vmap in vmaps}
 
 
 def write_report(out_dir: Path, dest: Path, console: Console) -> list[Path]:
@@ -70,7 +72,8 @@ def write_report(out_dir: Path, dest: Path, console: Console) -> list[Path]:
                 .reset_index())
     summaries = [json.loads(p.read_text())
                  for p in sorted((out_dir / PRIORS_DIR).glob("explore-*.json"))]
-    shares = _well_localised(out_dir)
+    vmaps = list(_vmaps(out_dir))  # read once: for the priors' table and their figures
+    shares = _well_localised(out_dir, vmaps)
     for sm in summaries:  # what the prior's virtual map knows well
         sm["vm_observed_cells"], sm["vm_share_logdet_le0"] = shares.get(
             (sm.get("env"), sm.get("seed")), (None, float("nan")))
@@ -84,7 +87,7 @@ def write_report(out_dir: Path, dest: Path, console: Console) -> list[Path]:
     worlds = {p.stem: load_world(p) for p in (out_dir / WORLDS_DIR).glob("*.toml")}
     for env, g in trials.groupby("env"):
         written += plot_curves(env, g, series, dest / f"curves-{env}")
-    for env, seed, vmap in _vmaps(out_dir):
+    for env, seed, vmap in vmaps:
         of_prior = trials[(trials.env == env) & (trials.prior_seed == seed)]
         if env in worlds:
             written += plot_virtual_map(vmap, worlds[env], series, of_prior,

@@ -254,7 +254,7 @@ def vmap(
         world = None
     plot_virtual_map(vm, world, np.array(graph.poses)[:, :2], png,
                      prior_logdet=4 * float(np.log(cfg.mapper.prior_sigma_m)))
-    observed, share = built.observed_cells(), built.well_localised_share()
+    observed, share = built.well_localised()
     share = (f", {100 * share:.0f} % of them with log det Sigma_v <= 0 (about 1 m or better)"
              if observed else "")
     console.print(f"virtual map {vm.cov_xx.shape[1]} x {vm.cov_xx.shape[0]} cells of "

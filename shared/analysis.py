@@ -382,13 +382,10 @@ class BuiltVirtualMap:
     stamp_ns: int  # the later of the two inputs' stamps: the map's stamp
     wall_s: float  # the build's wall-clock seconds
 
-    def observed_cells(self) -> int:
-        """Cells the map has observed: their uncertainty below the prior's."""
-        return well_localised(self.vm.logdet, self.config.mapper.prior_sigma_m)[0]
-
-    def well_localised_share(self) -> float:
-        """The share of the observed cells with log det Sigma_v <= 0 (`well_localised`)."""
-        return well_localised(self.vm.logdet, self.config.mapper.prior_sigma_m)[1]
+    def well_localised(self) -> tuple[int, float]:
+        """(cells the map has observed, the share of them with log det Sigma_v <= 0):
+        `well_localised` with the recording's prior Sigma_0."""
+        return well_localised(self.vm.logdet, self.config.mapper.prior_sigma_m)
 
     def write(self, out: Path, metadata: dict[str, dict[str, str]]) -> None:
         """A recording holding the map alone, on map/virtual as the mapper publishes it."""
