@@ -155,7 +155,8 @@ def check_planner(value: str) -> str:
 PlannerOpt = Annotated[str, typer.Option("--planner", callback=check_planner,
                                          help="vm: virtual-map utility (the paper's); "
                                          "vm-rel: its cells counted relative to the map's best "
-                                         "cell; sd: shortest distance; em: belief propagation "
+                                         "cell; vm-heading: a virtual map per heading (not the "
+                                         "paper's); sd: shortest distance; em: belief propagation "
                                          "per candidate (the paper's EM baseline); or "
                                          "an installed strategy (vmnav services)")]
 

@@ -154,8 +154,9 @@ def rerun(
 @rerun_app.command(rich_help_panel="Recordings")
 def replan(
     file: Annotated[Path, typer.Argument(help="a mission recording (vmnav mission)")],
-    planner: Annotated[str | None, typer.Option("--planner", help="vm, vm-rel, sd "
-                                                "or em" + _dflt("the recorded one"))] = None,
+    planner: Annotated[str | None, typer.Option("--planner", help="vm, vm-rel, "
+                                                "vm-heading, sd or em"
+                                                + _dflt("the recorded one"))] = None,
     out_file: Annotated[Path | None, typer.Option("--out", help="recording of the new planner "
                                                   "outputs"
                                                   + _dflt("FILE.replan-PLANNER.mcap, beside "

@@ -375,7 +375,9 @@ class PlannerConfig(_Section):
 
     strategy: str = Field("vm", pattern=r"^[A-Za-z0-9_.\-]+$", description="vm: the paper's "
                           "virtual-map utility; vm-rel: each crossed cell counted relative to "
-                          "the map's best cell (length never a reward); sd: shortest distance; "
+                          "the map's best cell (length never a reward); vm-heading: each cell's "
+                          "uncertainty from the keyframes of about the heading the path crosses "
+                          "it in (not the paper's); sd: shortest distance; "
                           "em: full belief propagation (the `em` section); another name: a "
                           "strategy installed under the `vmnav.strategies` entry points")
     d_sd_m: float = Field(25.0, gt=0, description="paper: shortest-distance action this far "
@@ -416,6 +418,10 @@ class PlannerConfig(_Section):
     edge_step_m: float = Field(0.5, gt=0, description="edges are checked every this far")
     utility_step_m: float = Field(0.5, gt=0, description="paths are sampled every this far to "
                                   "find the virtual-map cells they cross")
+    heading_sector_deg: float = Field(15.0, gt=0, le=360, description="vm-heading (not the "
+                                      "paper's): one virtual map per heading sector this wide, "
+                                      "each from the keyframes within slam.loop_max_heading_deg "
+                                      "of its centre")
     connect_neighbors: int = Field(8, ge=1, description="roadmap nodes tried when connecting a "
                                    "position (vehicle, action, goal) to the roadmap")
     waypoint_tolerance_m: float = Field(3.0, gt=0, description="replan when the estimate is this "

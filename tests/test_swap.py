@@ -140,7 +140,8 @@ def test_an_installed_plugin_is_found_by_name(prior, inproc_swapped, tmp_path):
     assert payload_digest(by_strategy) == payload_digest(by_service) == payload_digest(
         inproc_swapped)
     unknown = vmnav(*mission_args(prior, tmp_path / "x.mcap", "--planner", "nearest"))
-    assert unknown.returncode == 2 and "choose one of vm, vm-rel, sd, em" in unknown.stderr
+    assert unknown.returncode == 2
+    assert "choose one of vm, vm-rel, vm-heading, sd, em" in unknown.stderr
 
 
 def test_an_external_planner_joins_the_run(prior, zenoh_swapped, tmp_path):

@@ -17,6 +17,7 @@ from vmnav.shared.world import load_world
 
 if TYPE_CHECKING:
     from vmnav.services.planner.em import EmParams
+    from vmnav.services.planner.heading import HeadingParams
 
 
 def em_params(config: VmnavConfig) -> EmParams:
@@ -45,12 +46,25 @@ def em_params(config: VmnavConfig) -> EmParams:
         vmap=params_of(config), cells=em.cells)
 
 
+def heading_params(config: VmnavConfig) -> HeadingParams:
+    from vmnav.services.mapper.service import params_of
+    from vmnav.services.planner.heading import HeadingParams
+
+    pc = config.planner
+    return HeadingParams(alpha_per_m=pc.alpha_per_m, step_m=pc.utility_step_m,
+                         sector_rad=math.radians(pc.heading_sector_deg),
+                         gate_rad=math.radians(config.slam.loop_max_heading_deg),
+                         vmap=params_of(config))
+
+
 def make(name: str, ctx: RunContext) -> Planner:
     """The planner of a run, with its strategy: built in, or installed (`vmnav.strategies`)."""
     cfg = ctx.config.planner
     if cfg.strategy in STRATEGIES:
         em = em_params(ctx.config) if cfg.strategy == "em" else None
-        strategy = make_strategy(cfg.strategy, cfg.alpha_per_m, cfg.utility_step_m, em)
+        heading = heading_params(ctx.config) if cfg.strategy == "vm-heading" else None
+        strategy = make_strategy(cfg.strategy, cfg.alpha_per_m, cfg.utility_step_m, em,
+                                 heading)
     else:
         strategy = plugin_strategy(cfg.strategy, ctx.config)
     if cfg.n_pr > 0 and strategy.uses_revisits:

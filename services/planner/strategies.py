@@ -3,6 +3,9 @@
 - `vm`: the paper's virtual-map utility, U = - sum log det Sigma_v - alpha * length; argmax.
 - `vm-rel`: the same, each crossed cell counted relative to the map's best cell (utility.py),
   so that length is never a reward.
+- `vm-heading`: the paper's utility with a virtual map per heading sector (heading.py): a cell
+  counts only what keyframes of about the heading the path crosses it in saw, the views a loop
+  closure can match.
 - `sd`: shortest distance: only the shortest-distance actions, U = - length.
 - `em`: full belief propagation along every candidate (em.py), U = - sum over the map of
   log det Sigma_v' - alpha * length.
@@ -30,6 +33,7 @@ from vmnav.shared.messages import OccupancyGrid, PoseGraph
 
 if TYPE_CHECKING:
     from vmnav.services.planner.em import EmParams
+    from vmnav.services.planner.heading import HeadingParams
     from vmnav.shared.config import VmnavConfig
 
 
@@ -89,7 +93,7 @@ class ShortestDistanceStrategy:
         return [Scored(t, -t.length_m) for t in terms]
 
 
-STRATEGIES = ("vm", "vm-rel", "sd", "em")
+STRATEGIES = ("vm", "vm-rel", "vm-heading", "sd", "em")
 
 
 def known_strategies() -> tuple[str, ...]:
@@ -117,9 +121,16 @@ def plugin_strategy(name: str, config: VmnavConfig) -> Strategy:
 
 
 def make_strategy(name: str, alpha_per_m: float, step_m: float,
-                  em: EmParams | None = None) -> Strategy:
+                  em: EmParams | None = None, heading: HeadingParams | None = None) -> Strategy:
     if name in ("vm", "vm-rel"):
         return VirtualMapStrategy(alpha_per_m, step_m, relative=name == "vm-rel")
+    if name == "vm-heading":
+        if heading is None:
+            raise ConfigError("planner strategy 'vm-heading' needs its parameters "
+                              "(HeadingParams)")
+        from vmnav.services.planner.heading import HeadingVirtualMapStrategy
+
+        return HeadingVirtualMapStrategy(heading)
     if name == "sd":
         return ShortestDistanceStrategy(step_m)
     if name == "em":

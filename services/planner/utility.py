@@ -42,6 +42,22 @@ def samples_of(paths: Sequence[np.ndarray], step_m: float
 
 def _samples_xy(paths: Sequence[np.ndarray], step_m: float
                 ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    x, y, pid, total, _ = _samples(paths, step_m, headings=False)
+    return x, y, pid, total
+
+
+def samples_with_headings(paths: Sequence[np.ndarray], step_m: float
+                          ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray,
+                                     np.ndarray]:
+    """As `_samples_xy`, and the heading (rad, `map`) each sample travels in: its segment's;
+    a vertex takes the segment that leaves it (a path's last vertex, the one that reaches it)."""
+    x, y, pid, total, heading = _samples(paths, step_m, headings=True)
+    assert heading is not None
+    return x, y, pid, total, heading
+
+
+def _samples(paths: Sequence[np.ndarray], step_m: float, headings: bool
+             ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray | None]:
     verts = [np.asarray(p, dtype=float).reshape(-1, 2) for p in paths]
     counts = np.array([len(v) for v in verts])
     V = np.concatenate(verts) if verts else np.zeros((0, 2))
@@ -69,7 +85,23 @@ def _samples_xy(paths: Sequence[np.ndarray], step_m: float
     x0, y0 = vx[j], vy[j]
     x = np.concatenate([x0 + f * (vx[nxt] - x0), vx])
     y = np.concatenate([y0 + f * (vy[nxt] - y0), vy])
-    return x, y, np.concatenate([pid_s, pid_v]), total
+    heading = None
+    if headings:
+        # each vertex's outgoing segment; a path's last vertex (and a one-vertex path) keeps
+        # the segment before it (0 when it has none)
+        out = np.zeros(len(vx))
+        if len(vx) > 1:
+            out[:-1] = np.arctan2(np.diff(vy), np.diff(vx))
+            # a repeated vertex (a segment of no length) keeps the heading it arrived in
+            moving = np.concatenate([seg > 0, [False]])
+            moving[first] |= True  # a path's first vertex starts afresh
+            out = out[np.maximum.accumulate(np.where(moving, np.arange(len(vx)), 0))]
+        last = first + counts - 1
+        multi = counts > 1
+        out[last[multi]] = out[last[multi] - 1]
+        out[last[~multi]] = 0.0
+        heading = np.concatenate([out[j], out])
+    return x, y, np.concatenate([pid_s, pid_v]), total, heading
 
 
 class CostMap:

@@ -1,0 +1,113 @@
+"""`vm-heading`: the paper's virtual-map utility with a virtual map per heading.
+
+The paper's virtual map credits a cell whatever heading a path crosses it in. A forward-looking
+sonar closes a loop only between views of similar heading (the SLAM's loop search takes
+candidates within `slam.loop_max_heading_deg` = 30 deg of the new keyframe's heading), so a
+revisit in the opposite direction to the prior's views closes nothing. On the built-in marina,
+missions drive the exploration's circuit the other way and close no loops against the prior
+(README, "What to expect"), yet `vm` credits those cells as if they would.
+
+This variant keeps the paper's utility and its alpha,
+
+    U(X) = - sum over the cells X crosses of log det Sigma_v(cell, heading)  -  alpha * length(X)
+
+but takes each cell's Sigma_v from a virtual map built only from the keyframes whose heading lies
+within the loop gate of the heading the path crosses the cell in. The headings are binned in
+sectors of `planner.heading_sector_deg` (15 deg): the map of sector s is built by the mapper's own
+builder from the keyframes within `slam.loop_max_heading_deg` of the sector's centre, so a path's
+heading is at most half a sector further from the keyframes counted than the loop gate. A cell a
+path crosses in several headings counts once, at its best. The maps are built once, from the
+first graph and occupancy map the strategy is given (the mapper builds `map/virtual` once too).
+
+It is an extension of the paper's method, not the paper's: issue 12 of the project's tracker.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+from dataclasses import dataclass
+
+import numpy as np
+
+from vmnav.services.mapper.builder import Grid, IncrementalMap, VirtualMapParams
+from vmnav.services.planner.strategies import Beliefs, Scored
+from vmnav.services.planner.utility import Terms, samples_with_headings, utility
+from vmnav.shared import topics
+from vmnav.shared.messages import OccupancyGrid, PoseGraph
+
+
+@dataclass(frozen=True)
+class HeadingParams:
+    alpha_per_m: float
+    step_m: float
+    sector_rad: float  # width of a heading sector
+    gate_rad: float  # keyframes within this of a sector's centre build its map
+    vmap: VirtualMapParams
+
+
+def _wrap(a: np.ndarray) -> np.ndarray:
+    return (a + np.pi) % (2.0 * np.pi) - np.pi
+
+
+class HeadingCostMap:
+    """log det Sigma_v per (heading sector, cell) of one graph and occupancy map."""
+
+    def __init__(self, graph: PoseGraph, occupancy: OccupancyGrid, p: HeadingParams) -> None:
+        grid = Grid.of(occupancy, p.vmap)
+        self.origin = np.asarray(grid.origin, dtype=float)
+        self.res = float(p.vmap.resolution_m)
+        self.shape = grid.classes.shape
+        self.sectors = max(1, int(round(2.0 * math.pi / p.sector_rad)))
+        self.width = 2.0 * math.pi / self.sectors
+        inc = IncrementalMap(grid, p.vmap)
+        theta = np.array([q[2] for q in graph.poses], dtype=float)
+        covs = np.asarray(graph.covariances, dtype=float).reshape(-1, 3, 3)
+        self.logdet = np.empty((self.sectors, grid.size))
+        self.keyframes = np.zeros(self.sectors, dtype=np.int64)  # how many built each
+        for s in range(self.sectors):
+            idx = np.flatnonzero(np.abs(_wrap(theta - s * self.width)) <= p.gate_rad)
+            snap = inc.build([graph.keys[i] for i in idx], [graph.poses[i] for i in idx],
+                             covs[idx])
+            self.logdet[s] = snap.logdet
+            self.keyframes[s] = len(idx)
+
+    def sector_of(self, heading: np.ndarray) -> np.ndarray:
+        return np.round(np.mod(heading, 2.0 * np.pi) / self.width).astype(np.int64) % self.sectors
+
+    def terms_of(self, paths: Sequence[np.ndarray], step_m: float) -> list[Terms]:
+        x, y, pid, lengths, heading = samples_with_headings(paths, step_m)
+        col = np.floor((x - self.origin[0]) / self.res).astype(np.int64)
+        row = np.floor((y - self.origin[1]) / self.res).astype(np.int64)
+        rows, cols = self.shape
+        inside = (row >= 0) & (row < rows) & (col >= 0) & (col < cols)
+        n = rows * cols
+        cell = row[inside] * cols + col[inside]
+        cost = self.logdet[self.sector_of(heading[inside]), cell]
+        key = pid[inside] * n + cell
+        # each (path, cell) once, at the lowest cost of the headings it is crossed in
+        order = np.lexsort((cost, key))
+        key, cost = key[order], cost[order]
+        first = np.concatenate([[True], key[1:] != key[:-1]]) if len(key) else key.astype(bool)
+        p_of = key[first] // n
+        sums = np.bincount(p_of, weights=cost[first], minlength=len(paths))
+        counts = np.bincount(p_of, minlength=len(paths))
+        return [Terms(float(u), float(d), int(c))
+                for u, d, c in zip(sums, lengths, counts, strict=True)]
+
+
+class HeadingVirtualMapStrategy:
+    name = "vm-heading"
+    requires: tuple[str, ...] = (topics.SLAM_GRAPH,)
+    uses_revisits = True
+
+    def __init__(self, params: HeadingParams) -> None:
+        self.params = params
+        self.costmap: HeadingCostMap | None = None
+
+    def score(self, paths: Sequence[np.ndarray], beliefs: Beliefs) -> list[Scored]:
+        if self.costmap is None:
+            assert beliefs.graph is not None and beliefs.occupancy is not None
+            self.costmap = HeadingCostMap(beliefs.graph, beliefs.occupancy, self.params)
+        terms = self.costmap.terms_of(paths, self.params.step_m)
+        return [Scored(t, utility(t, self.params.alpha_per_m)) for t in terms]
