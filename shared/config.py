@@ -58,6 +58,12 @@ class ZenohConfig(_Section):
         (), description="services the launcher does not start: it waits (run."
         "startup_timeout_s) for each to join, run elsewhere as `vmnav service NAME`"
     )
+    fork_server: bool = Field(
+        True, description="start the services by forking them from one server process that "
+        "has imported the built-in services' modules once (Python's multiprocessing "
+        "forkserver), not as a fresh interpreter each: on 2 cores the imports were most of the "
+        "start-up. Off: `python -m vmnav.shared.zenoh_service` per service"
+    )
 
 
 class RecorderConfig(_Section):

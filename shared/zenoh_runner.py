@@ -47,6 +47,7 @@ from vmnav.shared.bus import (
     Envelope,
 )
 from vmnav.shared.errors import RunError
+from vmnav.shared.forked import ForkedService
 from vmnav.shared.lockstep import (
     RunResult,
     TickCallback,
@@ -54,7 +55,9 @@ from vmnav.shared.lockstep import (
 )
 from vmnav.shared.messages import MissionStatus
 from vmnav.shared.netcheck import check_zenoh_config
-from vmnav.shared.wiring import RunContext, Schedule, spec
+from vmnav.shared.wiring import SERVICES, RunContext, Schedule, spec
+
+ServiceProcess = subprocess.Popen[bytes] | ForkedService  # a service the launcher started
 
 COORDINATOR = "coordinator"
 POLL_S = 0.2
@@ -178,7 +181,7 @@ class ZenohBackend:
         self,
         session: zenoh.Session,
         ctx: RunContext,
-        procs: dict[str, subprocess.Popen[bytes]],
+        procs: dict[str, ServiceProcess],
         logs: dict[str, Path],
     ) -> None:
         self.session, self.ctx, self.procs, self.logs = session, ctx, procs, logs
@@ -372,7 +375,7 @@ def run_zenoh(
             query.reply(query.key_expr, manifest)
 
     queryable = session.declare_queryable(topics.control_key(ctx.run_id, "ctl/manifest"), answer)
-    procs: dict[str, subprocess.Popen[bytes]] = {}
+    procs: dict[str, ServiceProcess] = {}
     logs: dict[str, Path] = {}
     backend = None
     try:
@@ -409,24 +412,30 @@ def join_command(name: str, ctx: RunContext, endpoint: str | None) -> str:
     return cmd
 
 
-def _spawn(name: str, ctx: RunContext, endpoint: str, log: Path) -> subprocess.Popen[bytes]:
+def _spawn(name: str, ctx: RunContext, endpoint: str, log: Path) -> ServiceProcess:
     # `vmnav service` without the CLI's own imports (typer, rich): half a second less per process
-    cmd = [sys.executable, "-m", "vmnav.shared.zenoh_service", "service", name, "--namespace",
-           ctx.run_id, "--connect", endpoint]
+    argv = ["service", name, "--namespace", ctx.run_id, "--connect", endpoint]
     if ctx.config.zenoh.config_file:
-        cmd += ["--zenoh-config", str(ctx.config.zenoh.config_file)]
+        argv += ["--zenoh-config", str(ctx.config.zenoh.config_file)]
     env = dict(os.environ)
     env.setdefault("OMP_NUM_THREADS", "1")  # deterministic, and faster on 2 cores (k-means, BLAS)
     # A service's session needs few Zenoh threads; the default pools, one set per process,
     # cost context switches when six processes share two cores (see `vmnav bench bus`).
     env.setdefault("ZENOH_RUNTIME", ZENOH_RUNTIME)
+    if ctx.config.zenoh.fork_server:
+        # the built-in services' modules, imported once in the server (swapped ones are not:
+        # a child imports them itself, so an edited plugin is never stale)
+        preload = sorted({SERVICES[n].factory.partition(":")[0] for n in ctx.services
+                          if n in SERVICES and n not in ctx.config.services})
+        return ForkedService(argv, env, str(log), preload)
+    cmd = [sys.executable, "-m", "vmnav.shared.zenoh_service", *argv]
     with open(log, "wb") as out:
         # own session: a Ctrl-C at the terminal reaches the launcher, which stops the run in order
         return subprocess.Popen(cmd, stdout=out, stderr=subprocess.STDOUT, env=env,
                                 start_new_session=True)
 
 
-def _reap(procs: dict[str, subprocess.Popen[bytes]], timeout_s: float = 30.0) -> None:
+def _reap(procs: dict[str, ServiceProcess], timeout_s: float = 30.0) -> None:
     deadline = time.monotonic() + timeout_s
     for proc in procs.values():
         try:

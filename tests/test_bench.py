@@ -46,7 +46,8 @@ def test_bench_planner_times_utility_and_astar_per_replan(tmp_path):
                    timeout=600, cwd=tmp_path)
     assert proc.returncode == 0, proc.stderr
     figures = json.loads(proc.stdout)["pool"]  # stdout is the JSON alone
-    assert set(figures) == {"em", "vm", "vm-rel", "sd"}  # the paper's Table I, and vm-rel
+    # the paper's Table I, and the variants
+    assert set(figures) == {"em", "vm", "vm-rel", "vm-heading", "sd"}
     assert all(row["replans"] == 9 for row in figures.values())  # 3 positions x 3 goals
     assert figures["sd"]["candidates_median"] == 1 < figures["vm"]["candidates_median"]
     assert figures["em"]["candidates_median"] == figures["vm"]["candidates_median"]

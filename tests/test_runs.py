@@ -3,6 +3,7 @@ runner and across them; a different seed does not."""
 
 from __future__ import annotations
 
+import os
 import threading
 import time
 
@@ -26,6 +27,9 @@ def digests(tmp_path_factory):
             path = tmp / f"{runner}-{i}.mcap"
             toy_run(runner, path, toy_config(seed=7))
             out[(runner, i)] = payload_digest(path)
+    fresh = tmp / "zenoh-fresh.mcap"  # each service a fresh interpreter, not forked
+    toy_run("zenoh", fresh, toy_config(seed=7).with_overrides(zenoh={"fork_server": False}))
+    out["fresh"] = payload_digest(fresh)
     other = tmp / "inproc-seed8.mcap"
     toy_run("inproc", other, toy_config(seed=8))
     out["seed8"] = payload_digest(other)
@@ -43,6 +47,26 @@ def test_zenoh_twice_is_identical(digests):
 
 def test_zenoh_equals_inproc(digests):
     assert digests[("zenoh", 0)] == digests[("inproc", 0)]
+
+
+def test_forked_services_run_as_fresh_interpreters_do(digests):
+    assert digests["fresh"] == digests[("zenoh", 0)]
+
+
+def test_services_are_forked_from_one_server_and_named_in_the_process_list(tmp_path):
+    parents: dict[str, int] = {}
+
+    def on_tick(t_ns, status):
+        if not parents and t_ns >= 1_000_000_000:
+            for p in psutil.Process().children(recursive=True):
+                words = " ".join(p.cmdline()).split()
+                if words[:2] == ["vmnav", "service"]:
+                    parents[words[2]] = p.ppid()
+
+    toy_run("zenoh", tmp_path / "r.mcap", toy_config(sim_s=3.0), on_tick=on_tick)
+    assert set(parents) == set(graph("toy"))
+    (server,) = set(parents.values())  # one server forked them all, and it is not the launcher
+    assert server != os.getpid()
 
 
 def test_another_seed_gives_other_payloads(digests):
