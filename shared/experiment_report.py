@@ -4,6 +4,7 @@ uncertainty and position error against distance travelled (the paper's Figs. 5-7
 
 from __future__ import annotations
 
+import itertools
 from dataclasses import dataclass
 
 import numpy as np
@@ -42,30 +43,37 @@ def paired_ratio(num: np.ndarray, den: np.ndarray, params: ReportParams,
 
 
 def summary_table(trials, baselines: tuple[str, ...] = ("sd", "em"),  # type: ignore[no-untyped-def]
-                  reference: str = "vm", params: ReportParams | None = None):
-    """Per env and goal, `reference` / each baseline present: the ratio of mean uncertainty
-    and of RMSE over the trials both reached, with a paired bootstrap interval."""
+                  references: tuple[str, ...] | None = None,
+                  params: ReportParams | None = None):
+    """Per env and goal, each reference planner / each baseline present: the ratio of mean
+    uncertainty and of RMSE over the trials both reached, with a paired bootstrap interval.
+    References: every planner of the trials that is not a baseline (`vm` first)."""
     import pandas as pd
 
     params = params or ReportParams()
+    if references is None:
+        present = sorted(set(trials.planner) - set(baselines))
+        references = tuple(sorted(present, key=lambda p: (p != "vm", p)))
     rows = []
     for (env, goal), g in trials.groupby(["env", "goal"], sort=True):
-        ref = g[g.planner == reference].set_index(list(PAIR_KEYS))
-        for base in baselines:
+        for reference, base in itertools.product(references, baselines):
+            ref = g[g.planner == reference].set_index(list(PAIR_KEYS))
             other = g[g.planner == base].set_index(list(PAIR_KEYS))
             if ref.empty or other.empty:
                 continue
             both = ref.add_suffix("_a").join(other.add_suffix("_b"), how="inner")
             both = both[both.reached_a & both.reached_b]
             row = {"env": env, "goal": int(goal), "pair": f"{reference}/{base}",
-                   "pairs": len(both), f"reached_{reference}": int(ref.reached.sum()),
-                   f"trials_{reference}": len(ref), "reached_base": int(other.reached.sum()),
+                   "pairs": len(both), "reached": int(ref.reached.sum()),
+                   "trials": len(ref), "reached_base": int(other.reached.sum()),
                    "trials_base": len(other)}
+            # vm's resampling stream is named as it was before other references were reported
+            which = base if reference == "vm" else f"{reference}/{base}"
             for m in METRICS:
                 if len(both):
                     r, lo, hi = paired_ratio(both[f"{m}_a"].to_numpy(float),
                                              both[f"{m}_b"].to_numpy(float), params,
-                                             f"{env}/{goal}/{base}/{m}")
+                                             f"{env}/{goal}/{which}/{m}")
                 else:
                     r = lo = hi = float("nan")
                 row.update({f"{m}_ratio": r, f"{m}_lo": lo, f"{m}_hi": hi})

@@ -355,3 +355,16 @@ def test_compose_has_a_dask_profile_of_single_threaded_workers():
     assert worker["command"][:3] == ["dask", "worker", "tcp://dask-scheduler:8786"]
     assert worker["command"][worker["command"].index("--nthreads") + 1] == "1"
     assert worker["environment"]["OMP_NUM_THREADS"] == "1"
+
+
+def test_summary_reports_every_variant_against_the_baselines():
+    rows = []
+    for seed in range(3):
+        for planner, u in (("vm", 1.0), ("vm-heading", 1.5), ("sd", 2.0)):
+            rows.append({"env": "e", "goal": 1, "planner": planner, "seed": seed,
+                         "prior_seed": 0, "reached": True, "uncertainty_mean": u + seed,
+                         "rmse_m": 1.0})
+    s = summary_table(pd.DataFrame(rows)).set_index("pair")
+    assert list(s.index) == ["vm/sd", "vm-heading/sd"]  # vm first, then the others
+    assert s.loc["vm-heading/sd", "uncertainty_mean_ratio"] == pytest.approx(2.5 / 3.0)
+    assert s.loc["vm/sd", "uncertainty_mean_ratio"] == pytest.approx(2.0 / 3.0)
