@@ -10,8 +10,9 @@ The server is started without threads of its own (`OMP_NUM_THREADS=1`, no Zenoh 
 a session is opened by each service after the fork, so no runtime thread is ever forked), and is
 kept for the life of the launcher's process. Each child then behaves as the process
 `python -m vmnav.shared.zenoh_service service NAME ...` would: its own session (a Ctrl-C at the
-terminal reaches the launcher only), stdout and stderr to the service's log, the environment the
-launcher would have given it, and `vmnav service NAME ...` as its process title.
+terminal reaches the launcher only), stdout and stderr to the service's log, the environment and
+working directory the launcher has when it spawns it, and `vmnav service NAME ...` as its process
+title.
 
 `ForkedService` gives the launcher what it uses of `subprocess.Popen`: pid, poll, wait,
 terminate, kill.
@@ -29,6 +30,11 @@ from typing import Any
 
 _LOCK = threading.Lock()
 _CONTEXT: Any = None
+
+
+def start_server(preload: Iterable[str], env: Mapping[str, str]) -> None:
+    """Start the server (once per process) without waiting for its imports."""
+    _context(preload, env)
 
 
 def _context(preload: Iterable[str], env: Mapping[str, str]) -> Any:
@@ -60,7 +66,8 @@ def _context(preload: Iterable[str], env: Mapping[str, str]) -> Any:
 
 
 def _serve(argv: Sequence[str], env: Mapping[str, str], log: str) -> None:
-    """The child: what `python -m vmnav.shared.zenoh_service *argv` would do."""
+    """The child: what `python -m vmnav.shared.zenoh_service *argv` would do (multiprocessing
+    has already moved it to the launcher's working directory of the moment)."""
     import setproctitle
 
     # first: it rewrites the process's argv in place, which it declines to do once the

@@ -85,6 +85,10 @@ def launch(
     if runner not in RUNNERS:
         raise ConfigError(f"unknown runner {runner!r}; choose one of {', '.join(RUNNERS)}")
     run_id = run_id or new_run_id(graph)
+    if runner == "zenoh" and spawn:
+        from vmnav.shared.zenoh_runner import prestart
+
+        prestart(services, config)  # its imports overlap the checks below
     if config.mission.prior is not None:
         from vmnav.shared.prior import load_prior
 

@@ -37,7 +37,7 @@ import sys
 import time
 from collections.abc import Callable, Sequence
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import zenoh
 
@@ -47,7 +47,7 @@ from vmnav.shared.bus import (
     Envelope,
 )
 from vmnav.shared.errors import RunError
-from vmnav.shared.forked import ForkedService
+from vmnav.shared.forked import ForkedService, start_server
 from vmnav.shared.lockstep import (
     RunResult,
     TickCallback,
@@ -56,6 +56,9 @@ from vmnav.shared.lockstep import (
 from vmnav.shared.messages import MissionStatus
 from vmnav.shared.netcheck import check_zenoh_config
 from vmnav.shared.wiring import SERVICES, RunContext, Schedule, spec
+
+if TYPE_CHECKING:
+    from vmnav.shared.config import VmnavConfig
 
 ServiceProcess = subprocess.Popen[bytes] | ForkedService  # a service the launcher started
 
@@ -412,22 +415,39 @@ def join_command(name: str, ctx: RunContext, endpoint: str | None) -> str:
     return cmd
 
 
-def _spawn(name: str, ctx: RunContext, endpoint: str, log: Path) -> ServiceProcess:
-    # `vmnav service` without the CLI's own imports (typer, rich): half a second less per process
-    argv = ["service", name, "--namespace", ctx.run_id, "--connect", endpoint]
-    if ctx.config.zenoh.config_file:
-        argv += ["--zenoh-config", str(ctx.config.zenoh.config_file)]
+def _service_env() -> dict[str, str]:
     env = dict(os.environ)
     env.setdefault("OMP_NUM_THREADS", "1")  # deterministic, and faster on 2 cores (k-means, BLAS)
     # A service's session needs few Zenoh threads; the default pools, one set per process,
     # cost context switches when six processes share two cores (see `vmnav bench bus`).
     env.setdefault("ZENOH_RUNTIME", ZENOH_RUNTIME)
+    return env
+
+
+def _preload(services: Sequence[str], config: VmnavConfig) -> list[str]:
+    """What the fork server imports: the built-in services' modules (swapped ones are not: a
+    child imports them itself, so an edited plugin is never stale). All of them, not only the
+    part every service shares: marina goal-1 missions started in 5.1-5.2 s so, 5.8-5.9 s with
+    the shared part only, 6.5-6.8 s as fresh interpreters (`vmnav bench mission`)."""
+    return sorted({SERVICES[n].factory.partition(":")[0] for n in services
+                   if n in SERVICES and n not in config.services})
+
+
+def prestart(services: Sequence[str], config: VmnavConfig) -> None:
+    """Start the fork server now, if this run will fork its services, so that its imports
+    overlap the launcher's own preparation (it forks nothing until a service is spawned)."""
+    if config.zenoh.fork_server:
+        start_server(_preload(services, config), _service_env())
+
+
+def _spawn(name: str, ctx: RunContext, endpoint: str, log: Path) -> ServiceProcess:
+    # `vmnav service` without the CLI's own imports (typer, rich): half a second less per process
+    argv = ["service", name, "--namespace", ctx.run_id, "--connect", endpoint]
+    if ctx.config.zenoh.config_file:
+        argv += ["--zenoh-config", str(ctx.config.zenoh.config_file)]
+    env = _service_env()
     if ctx.config.zenoh.fork_server:
-        # the built-in services' modules, imported once in the server (swapped ones are not:
-        # a child imports them itself, so an edited plugin is never stale)
-        preload = sorted({SERVICES[n].factory.partition(":")[0] for n in ctx.services
-                          if n in SERVICES and n not in ctx.config.services})
-        return ForkedService(argv, env, str(log), preload)
+        return ForkedService(argv, env, str(log), _preload(ctx.services, ctx.config))
     cmd = [sys.executable, "-m", "vmnav.shared.zenoh_service", *argv]
     with open(log, "wb") as out:
         # own session: a Ctrl-C at the terminal reaches the launcher, which stops the run in order

@@ -6,6 +6,7 @@ from __future__ import annotations
 import os
 import threading
 import time
+from pathlib import Path
 
 import psutil
 import pytest
@@ -170,3 +171,24 @@ def test_an_observer_outside_the_run_hears_every_data_topic(tmp_path):
     recorded = {(c.publisher, c.topic): c.count for c in inspect(tmp_path / "r.mcap").channels}
     observed = {pair: seen.count(pair) for pair in set(seen)}
     assert observed == recorded and recorded[("toy-plant", "sim/truth")] > 100
+
+
+def test_forked_services_work_in_the_launchers_directory_of_the_moment(tmp_path, monkeypatch):
+    """The fork server keeps the directory it was started in; a service must not: relative
+    paths in its config are the launcher's, whichever run of this process started the server."""
+    toy_run("zenoh", tmp_path / "first.mcap", toy_config(sim_s=1.0))  # the server is up
+    later = tmp_path / "later"
+    later.mkdir()
+    monkeypatch.chdir(later)
+    cwds: dict[str, str] = {}
+
+    def on_tick(t_ns, status):
+        if not cwds:
+            for p in psutil.Process().children(recursive=True):
+                words = " ".join(p.cmdline()).split()
+                if words[:2] == ["vmnav", "service"]:
+                    cwds[words[2]] = p.cwd()
+
+    toy_run("zenoh", Path("rel.mcap"), toy_config(sim_s=1.0), on_tick=on_tick)
+    assert (later / "rel.mcap").exists()
+    assert cwds and set(cwds.values()) == {str(later)}
