@@ -25,7 +25,9 @@ def test_bench_mission_reports_both_runners_and_all_processes(tmp_path):
     assert proc.returncode == 0, proc.stderr
     figures = json.loads(proc.stdout)  # stdout is the JSON alone
     services = len(graph("mission"))
-    for runner, processes in (("zenoh", 1 + services), ("inproc", 1)):  # launcher + services
+    server = 1 if load_config().zenoh.fork_server else 0  # the server the services fork from
+    # the launcher, the fork server and the services
+    for runner, processes in (("zenoh", 1 + server + services), ("inproc", 1)):
         m = figures[runner]
         assert 0 < m["first_tick_s"] <= m["startup_s"] < m["wall_s"]
         assert m["rtf"] > 0 and m["sim_s"] == 12.0
