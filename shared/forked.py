@@ -38,16 +38,17 @@ def start_server(preload: Iterable[str], env: Mapping[str, str]) -> None:
 
 
 def _context(preload: Iterable[str], env: Mapping[str, str]) -> Any:
-    """The forkserver context, its server started (once per process) with `preload` imported
-    and `env`'s import-time settings (OMP_NUM_THREADS, ZENOH_RUNTIME) in its environment."""
+    """The forkserver context, its server running with `preload` imported and `env`'s
+    import-time settings (OMP_NUM_THREADS, ZENOH_RUNTIME) in its environment. The server starts
+    once per process; one that died is started again here, under the same settings (not by
+    multiprocessing, which would give it the launcher's environment as it is)."""
     global _CONTEXT
-    with _LOCK:
-        if _CONTEXT is not None:
-            return _CONTEXT
-        ctx = multiprocessing.get_context("forkserver")
-        ctx.set_forkserver_preload(["vmnav.shared.zenoh_service", *preload])
-        from multiprocessing import forkserver
+    from multiprocessing import forkserver
 
+    with _LOCK:
+        if _CONTEXT is None:
+            _CONTEXT = multiprocessing.get_context("forkserver")
+            _CONTEXT.set_forkserver_preload(["vmnav.shared.zenoh_service", *preload])
         main = sys.modules.get("__main__")
         saved_env = dict(os.environ)
         # the server would import the launcher's __main__ script (multiprocessing's preload
@@ -55,14 +56,13 @@ def _context(preload: Iterable[str], env: Mapping[str, str]) -> Any:
         main_file = main.__dict__.pop("__file__", None) if main is not None else None
         try:
             os.environ.update({k: v for k, v in env.items() if k not in os.environ})
-            forkserver.ensure_running()
+            forkserver.ensure_running()  # returns at once when it runs already
         finally:
             if main is not None and main_file is not None:
                 main.__file__ = main_file
             os.environ.clear()
             os.environ.update(saved_env)
-        _CONTEXT = ctx
-        return ctx
+        return _CONTEXT
 
 
 def _serve(argv: Sequence[str], env: Mapping[str, str], log: str) -> None:

@@ -192,3 +192,20 @@ def test_forked_services_work_in_the_launchers_directory_of_the_moment(tmp_path,
     toy_run("zenoh", Path("rel.mcap"), toy_config(sim_s=1.0), on_tick=on_tick)
     assert (later / "rel.mcap").exists()
     assert cwds and set(cwds.values()) == {str(later)}
+
+
+def test_a_fork_server_that_died_is_started_again(tmp_path):
+    from multiprocessing import forkserver
+
+    toy_run("zenoh", tmp_path / "a.mcap", toy_config(sim_s=1.0))
+    pid = forkserver._forkserver._forkserver_pid
+    os.kill(pid, 9)
+    deadline = time.monotonic() + 5.0  # dead, not reaped: multiprocessing reaps its own child
+    while psutil.Process(pid).status() != psutil.STATUS_ZOMBIE and time.monotonic() < deadline:
+        time.sleep(0.05)
+    toy_run("zenoh", tmp_path / "b.mcap", toy_config(sim_s=1.0))
+    again = forkserver._forkserver._forkserver_pid
+    assert again not in (None, pid)
+    # started under the services' settings again, not the launcher's environment as it is
+    assert "ZENOH_RUNTIME" in psutil.Process(again).environ()
+    assert inspect(tmp_path / "b.mcap").channels
