@@ -97,10 +97,6 @@ class ForkedService:
         self.pid: int = self._proc.pid
         self.args = list(argv)
 
-    @property
-    def returncode(self) -> int | None:
-        return self._proc.exitcode
-
     def poll(self) -> int | None:
         return self._proc.exitcode
 

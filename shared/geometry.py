@@ -12,6 +12,11 @@ def wrap_angle(a: float) -> float:
     return float((a + math.pi) % (2 * math.pi) - math.pi)
 
 
+def wrap_angles(a: np.ndarray) -> np.ndarray:
+    """`wrap_angle` of every element."""
+    return (np.asarray(a, dtype=float) + np.pi) % (2 * np.pi) - np.pi
+
+
 def rotation(yaw: float) -> np.ndarray:
     """2x2 rotation from body to `map`."""
     c, s = math.cos(yaw), math.sin(yaw)

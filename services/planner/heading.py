@@ -32,8 +32,9 @@ import numpy as np
 
 from vmnav.services.mapper.builder import Grid, IncrementalMap, VirtualMapParams
 from vmnav.services.planner.strategies import Beliefs, Scored
-from vmnav.services.planner.utility import Terms, samples_with_headings, utility
+from vmnav.services.planner.utility import Terms, grid_cells, samples_with_headings, utility
 from vmnav.shared import topics
+from vmnav.shared.geometry import wrap_angles
 from vmnav.shared.messages import OccupancyGrid, PoseGraph
 
 
@@ -46,10 +47,6 @@ class HeadingParams:
     vmap: VirtualMapParams
 
 
-def _wrap(a: np.ndarray) -> np.ndarray:
-    return (a + np.pi) % (2.0 * np.pi) - np.pi
-
-
 class HeadingCostMap:
     """log det Sigma_v per (heading sector, cell) of one graph and occupancy map."""
 
@@ -57,7 +54,7 @@ class HeadingCostMap:
         grid = Grid.of(occupancy, p.vmap)
         self.origin = np.asarray(grid.origin, dtype=float)
         self.res = float(p.vmap.resolution_m)
-        self.shape = grid.classes.shape
+        self.shape: tuple[int, int] = grid.classes.shape
         self.sectors = max(1, int(round(2.0 * math.pi / p.sector_rad)))
         self.width = 2.0 * math.pi / self.sectors
         inc = IncrementalMap(grid, p.vmap)
@@ -66,7 +63,7 @@ class HeadingCostMap:
         self.logdet = np.empty((self.sectors, grid.size))
         self.keyframes = np.zeros(self.sectors, dtype=np.int64)  # how many built each
         for s in range(self.sectors):
-            idx = np.flatnonzero(np.abs(_wrap(theta - s * self.width)) <= p.gate_rad)
+            idx = np.flatnonzero(np.abs(wrap_angles(theta - s * self.width)) <= p.gate_rad)
             snap = inc.build([graph.keys[i] for i in idx], [graph.poses[i] for i in idx],
                              covs[idx])
             self.logdet[s] = snap.logdet
@@ -77,12 +74,8 @@ class HeadingCostMap:
 
     def terms_of(self, paths: Sequence[np.ndarray], step_m: float) -> list[Terms]:
         x, y, pid, lengths, heading = samples_with_headings(paths, step_m)
-        col = np.floor((x - self.origin[0]) / self.res).astype(np.int64)
-        row = np.floor((y - self.origin[1]) / self.res).astype(np.int64)
-        rows, cols = self.shape
-        inside = (row >= 0) & (row < rows) & (col >= 0) & (col < cols)
-        n = rows * cols
-        cell = row[inside] * cols + col[inside]
+        inside, cell = grid_cells(x, y, self.origin, self.res, self.shape)
+        n = self.shape[0] * self.shape[1]
         cost = self.logdet[self.sector_of(heading[inside]), cell]
         key = pid[inside] * n + cell
         # each (path, cell) once, at the lowest cost of the headings it is crossed in

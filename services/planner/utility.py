@@ -104,6 +104,17 @@ def _samples(paths: Sequence[np.ndarray], step_m: float, headings: bool
     return x, y, np.concatenate([pid_s, pid_v]), total, heading
 
 
+def grid_cells(x: np.ndarray, y: np.ndarray, origin: np.ndarray, res: float,
+               shape: tuple[int, int]) -> tuple[np.ndarray, np.ndarray]:
+    """Which points fall inside a grid of this origin, cell size and (rows, cols), and the
+    flat (row-major) cell of each of those."""
+    col = np.floor((x - origin[0]) / res).astype(np.int64)
+    row = np.floor((y - origin[1]) / res).astype(np.int64)
+    rows, cols = shape
+    inside = (row >= 0) & (row < rows) & (col >= 0) & (col < cols)
+    return inside, row[inside] * cols + col[inside]
+
+
 class CostMap:
     """The virtual map's log det per cell, flattened once for fast lookups."""
 
@@ -119,12 +130,9 @@ class CostMap:
         """(path index, flat cell) of every cell a path crosses, each once per path, and the
         length of each path."""
         x, y, pid, lengths = _samples_xy(paths, step_m)
-        col = np.floor((x - self.origin[0]) / self.res).astype(np.int64)
-        row = np.floor((y - self.origin[1]) / self.res).astype(np.int64)
-        rows, cols = self.shape
-        inside = (row >= 0) & (row < rows) & (col >= 0) & (col < cols)
-        n = rows * cols
-        key = np.sort(pid[inside] * n + row[inside] * cols + col[inside])
+        inside, cell = grid_cells(x, y, self.origin, self.res, self.shape)
+        n = self.shape[0] * self.shape[1]
+        key = np.sort(pid[inside] * n + cell)
         key = key[np.concatenate([[True], key[1:] != key[:-1]])] if len(key) else key
         return key // n, key % n, lengths  # (np.unique hashes integers: ten times slower)
 
