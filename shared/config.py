@@ -59,10 +59,12 @@ class ZenohConfig(_Section):
         "startup_timeout_s) for each to join, run elsewhere as `vmnav service NAME`"
     )
     fork_server: bool = Field(
-        True, description="start the services by forking them from one server process that "
+        False, description="start the services by forking them from one server process that "
         "has imported the built-in services' modules once (Python's multiprocessing "
         "forkserver), not as a fresh interpreter each: on 2 cores the imports were most of the "
-        "start-up. Off: `python -m vmnav.shared.zenoh_service` per service"
+        "start-up (5.1 s instead of 6.5-6.8 s). Off by default until an intermittent failure "
+        "is understood (once in four test runs, no forked service reached its launcher). Off: "
+        "`python -m vmnav.shared.zenoh_service` per service"
     )
 
 

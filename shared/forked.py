@@ -1,4 +1,5 @@
-"""Services forked from a server that has imported their modules once (`zenoh.fork_server`).
+"""Services forked from a server that has imported their modules once (`zenoh.fork_server`,
+off by default).
 
 A Zenoh run starts seven services. As fresh interpreters each imports numpy, pydantic, Zenoh,
 vmnav's messages and its own libraries (open3d, GTSAM, numba, scipy): some 8 CPU seconds that two

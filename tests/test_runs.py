@@ -28,9 +28,9 @@ def digests(tmp_path_factory):
             path = tmp / f"{runner}-{i}.mcap"
             toy_run(runner, path, toy_config(seed=7))
             out[(runner, i)] = payload_digest(path)
-    fresh = tmp / "zenoh-fresh.mcap"  # each service a fresh interpreter, not forked
-    toy_run("zenoh", fresh, toy_config(seed=7).with_overrides(zenoh={"fork_server": False}))
-    out["fresh"] = payload_digest(fresh)
+    forked = tmp / "zenoh-forked.mcap"  # the services forked from one server
+    toy_run("zenoh", forked, _forked(toy_config(seed=7)))
+    out["forked"] = payload_digest(forked)
     other = tmp / "inproc-seed8.mcap"
     toy_run("inproc", other, toy_config(seed=8))
     out["seed8"] = payload_digest(other)
@@ -50,8 +50,12 @@ def test_zenoh_equals_inproc(digests):
     assert digests[("zenoh", 0)] == digests[("inproc", 0)]
 
 
+def _forked(cfg):
+    return cfg.with_overrides(zenoh={"fork_server": True})
+
+
 def test_forked_services_run_as_fresh_interpreters_do(digests):
-    assert digests["fresh"] == digests[("zenoh", 0)]
+    assert digests["forked"] == digests[("zenoh", 0)]
 
 
 def test_services_are_forked_from_one_server_and_named_in_the_process_list(tmp_path):
@@ -64,7 +68,7 @@ def test_services_are_forked_from_one_server_and_named_in_the_process_list(tmp_p
                 if words[:2] == ["vmnav", "service"]:
                     parents[words[2]] = p.ppid()
 
-    toy_run("zenoh", tmp_path / "r.mcap", toy_config(sim_s=3.0), on_tick=on_tick)
+    toy_run("zenoh", tmp_path / "r.mcap", _forked(toy_config(sim_s=3.0)), on_tick=on_tick)
     assert set(parents) == set(graph("toy"))
     (server,) = set(parents.values())  # one server forked them all, and it is not the launcher
     assert server != os.getpid()
@@ -176,7 +180,7 @@ def test_an_observer_outside_the_run_hears_every_data_topic(tmp_path):
 def test_forked_services_work_in_the_launchers_directory_of_the_moment(tmp_path, monkeypatch):
     """The fork server keeps the directory it was started in; a service must not: relative
     paths in its config are the launcher's, whichever run of this process started the server."""
-    toy_run("zenoh", tmp_path / "first.mcap", toy_config(sim_s=1.0))  # the server is up
+    toy_run("zenoh", tmp_path / "first.mcap", _forked(toy_config(sim_s=1.0)))  # server is up
     later = tmp_path / "later"
     later.mkdir()
     monkeypatch.chdir(later)
@@ -189,7 +193,7 @@ def test_forked_services_work_in_the_launchers_directory_of_the_moment(tmp_path,
                 if words[:2] == ["vmnav", "service"]:
                     cwds[words[2]] = p.cwd()
 
-    toy_run("zenoh", Path("rel.mcap"), toy_config(sim_s=1.0), on_tick=on_tick)
+    toy_run("zenoh", Path("rel.mcap"), _forked(toy_config(sim_s=1.0)), on_tick=on_tick)
     assert (later / "rel.mcap").exists()
     assert cwds and set(cwds.values()) == {str(later)}
 
@@ -197,13 +201,13 @@ def test_forked_services_work_in_the_launchers_directory_of_the_moment(tmp_path,
 def test_a_fork_server_that_died_is_started_again(tmp_path):
     from multiprocessing import forkserver
 
-    toy_run("zenoh", tmp_path / "a.mcap", toy_config(sim_s=1.0))
+    toy_run("zenoh", tmp_path / "a.mcap", _forked(toy_config(sim_s=1.0)))
     pid = forkserver._forkserver._forkserver_pid
     os.kill(pid, 9)
     deadline = time.monotonic() + 5.0  # dead, not reaped: multiprocessing reaps its own child
     while psutil.Process(pid).status() != psutil.STATUS_ZOMBIE and time.monotonic() < deadline:
         time.sleep(0.05)
-    toy_run("zenoh", tmp_path / "b.mcap", toy_config(sim_s=1.0))
+    toy_run("zenoh", tmp_path / "b.mcap", _forked(toy_config(sim_s=1.0)))
     again = forkserver._forkserver._forkserver_pid
     assert again not in (None, pid)
     # started under the services' settings again, not the launcher's environment as it is
