@@ -12,7 +12,7 @@ from typing import Annotated
 
 import typer
 
-from vmnav.cli import recordings, run, worlds
+from vmnav.cli import loops, recordings, run, worlds
 from vmnav.cli.bench_commands import bench_app
 from vmnav.cli.common import (
     console,
@@ -59,6 +59,7 @@ app.command(rich_help_panel="Run")(run.mission)
 
 
 app.command(rich_help_panel="Recordings")(recordings.plot)
+app.command(rich_help_panel="Recordings")(loops.loops)
 app.command(rich_help_panel="Run")(run.service)
 for _command in (recordings.inspect, recordings.digest, recordings.replay, recordings.recover,
                  recordings.record):

@@ -247,3 +247,37 @@ def test_old_marginals_after_a_loop_closure_are_recomputed_over_the_ticks_after_
                                                    atol=1e-12)
                 budget = used = 0
     assert passes >= 1 and converged >= 1
+
+
+def test_loop_audit_measures_each_accepted_loop_against_the_truth(laps_run):
+    # `vmnav loops`: one row per loop factor of the final graph, its error the one slam_report
+    # takes the worst of, and each loop matched again on true poses
+    from vmnav.shared.loop_audit import audit
+
+    path = laps_run[0]
+    graph, _ = graph_feed.last(iter_envelopes(path))
+    loops = [tuple(f.keys) for f in graph.factors if f.kind == "loop"]
+    result = audit(path)
+    assert [(r.old_key, r.new_key) for r in result.rows] == loops
+    assert max(r.error_m for r in result.rows) == pytest.approx(
+        slam_report(path).worst_loop_error_m)
+    for r in result.rows:
+        assert r.dims in (1, 2) and r.error_z >= 0 and r.range_m > 0
+        # on true poses the points bring a loop no farther from the truth than a metre here
+        assert r.floor_error_m < 1.0 and abs(r.imu_heading_error_deg) < 10
+    proc = run_cli("loops", str(path), "--json", check=True)
+    data = json.loads(proc.stdout)
+    assert data["summary"]["loops"] == len(loops) == len(data["loops"])
+    assert data["summary"]["over_1m"] == sum(r.error_m > 1.0 for r in result.rows)
+    table = run_cli("loops", str(path), "--top", "2", check=True).stdout
+    assert f"{len(loops)} loops" in table and "on true poses" in table
+
+
+def test_loop_audit_of_a_run_without_slam_is_a_clear_error(tmp_path):
+    from .conftest import toy_run
+
+    path = tmp_path / "toy.mcap"
+    toy_run("inproc", path)
+    proc = run_cli("loops", str(path))
+    assert proc.returncode != 0 and "Traceback" not in proc.stderr
+    assert "no slam/graph" in proc.stderr

@@ -1,0 +1,57 @@
+"""`vmnav loops`: the loop audit of a SLAM recording (shared/loop_audit.py)."""
+
+from __future__ import annotations
+
+from typing import Annotated
+
+import typer
+from rich import box
+from rich.table import Table
+
+from vmnav.cli.common import FileArg, console, out, print_json
+
+
+def loops(
+    file: FileArg,
+    top: Annotated[int, typer.Option(min=0, help="rows to list, worst first (0: all)")] = 15,
+    json_out: Annotated[bool, typer.Option("--json", help="print JSON: the summary and "
+                                           "every loop")] = False,
+    allow_truncated: Annotated[bool, typer.Option(help="audit the readable part of a file "
+                                                  "cut short instead of failing")] = False,
+) -> None:
+    """Audit the accepted loop closures of a SLAM recording against its truth: each loop's
+    error along what it measures (m and its own sigmas), its heading error, the IMU's relative
+    heading error it was pulled toward, and the same match redone on true poses (the sonar's
+    own floor)."""
+    from vmnav.shared.loop_audit import audit
+
+    with console.status(f"auditing the loops of {file} (re-matching each on true poses)"):
+        result = audit(file, allow_truncated=allow_truncated)
+    if json_out:
+        print_json(result.to_json())
+        return
+    s = result.summary()
+    if not s["loops"]:
+        out.print(f"{file}: no accepted loop closure")
+        return
+    out.print(
+        f"{file}: {s['loops']} loops ({s['one_direction']} measure one direction only), "
+        f"{s['over_1m']} more than 1 m off; error median {s['error_median_m']:.2f} m, p90 "
+        f"{s['error_p90_m']:.2f}, max {s['error_max_m']:.2f}, rms z {s['error_z_rms']:.1f}; "
+        f"heading rms {s['heading_rms_deg']:.2f} deg (z {s['heading_z_rms']:.1f})", highlight=False)
+    out.print(
+        f"  on true poses (the sonar's floor): {s['floor_over_1m']} more than 1 m off; median "
+        f"{s['floor_median_m']:.2f} m, p90 {s['floor_p90_m']:.2f}, max {s['floor_max_m']:.2f}; "
+        f"heading rms {s['floor_heading_rms_deg']:.2f} deg; matched structure "
+        f"{s['range_median_m']:.1f} m away (median)", highlight=False)
+    rows = sorted(result.rows, key=lambda r: -r.error_m)
+    table = Table(box=box.SIMPLE_HEAD, pad_edge=False)
+    for head in ("old", "new", "dims", "error m", "z", "heading deg", "z", "IMU deg",
+                 "floor m", "floor deg", "range m"):
+        table.add_column(head, justify="right")
+    for r in rows[:top] if top else rows:
+        table.add_row(str(r.old_key), str(r.new_key), str(r.dims), f"{r.error_m:.2f}",
+                      f"{r.error_z:.1f}", f"{r.heading_error_deg:+.2f}", f"{r.heading_z:+.1f}",
+                      f"{r.imu_heading_error_deg:+.2f}", f"{r.floor_error_m:.2f}",
+                      f"{r.floor_heading_error_deg:+.2f}", f"{r.range_m:.1f}")
+    out.print(table)

@@ -1,0 +1,162 @@
+"""Loop audit: every accepted loop of a SLAM recording against the recorded truth (`vmnav loops`).
+
+For each loop factor of the final graph:
+
+* its error along the directions it measures (a straight wall's match measures the offset
+  across it, not along it: `analysis.loop_error_m`), in metres and in its own sigmas (z);
+* its heading error, in degrees and in its own sigma;
+* the IMU's relative heading between the two keyframes against the truth: the prior the loop
+  ICP starts from and is pulled toward (`services/slam/loops.py`), mean over the second before
+  each keyframe;
+* the sonar's share: the same match made again with both submaps laid out on the TRUE poses, ICP
+  (no heading prior) started from the loop's own measurement. Where it comes back to the truth,
+  the points fix what the loop got wrong, and the error was the estimate's (the heading prior,
+  the submaps laid out on estimated poses); where it stays near the loop's answer, the points
+  themselves leave it free (a match of structure seen from far off fixes its heading weakly,
+  and a heading error turns into an offset at that range).
+
+It reads only the recording (truth, IMU, slam/scan, the last slam/graph) and the loop parameters of
+the config recorded in it.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import asdict, dataclass
+from pathlib import Path
+
+import numpy as np
+
+from vmnav.shared import analysis, graph_feed, topics
+from vmnav.shared.config import VmnavConfig
+from vmnav.shared.errors import RecordingError
+from vmnav.shared.recording import iter_envelopes
+
+
+@dataclass(frozen=True)
+class LoopRow:
+    old_key: int
+    new_key: int
+    dims: int  # translation directions the loop measures (1: a straight wall's match)
+    error_m: float  # along those directions
+    error_z: float  # the same in the factor's sigmas (norm over the directions)
+    heading_error_deg: float
+    heading_z: float
+    imu_heading_error_deg: float  # the IMU's relative heading against the truth
+    floor_error_m: float  # the match on true poses from the loop's answer: along its directions
+    floor_heading_error_deg: float
+    range_m: float  # from the new keyframe to its matched points' centroid
+
+
+@dataclass(frozen=True)
+class LoopAudit:
+    rows: list[LoopRow]
+
+    def summary(self) -> dict[str, float | int]:
+        if not self.rows:
+            return {"loops": 0}
+        err = np.array([r.error_m for r in self.rows])
+        floor = np.array([r.floor_error_m for r in self.rows])
+        th = np.array([r.heading_error_deg for r in self.rows])
+        floor_th = np.array([r.floor_heading_error_deg for r in self.rows])
+        z = np.array([r.error_z for r in self.rows])
+        return {
+            "loops": len(self.rows), "one_direction": sum(r.dims == 1 for r in self.rows),
+            "over_1m": int((err > 1.0).sum()), "error_median_m": float(np.median(err)),
+            "error_p90_m": float(np.percentile(err, 90)), "error_max_m": float(err.max()),
+            "error_z_rms": float(np.sqrt(np.mean(z**2))),
+            "heading_rms_deg": float(np.sqrt(np.mean(th**2))),
+            "heading_z_rms": float(np.sqrt(np.mean([r.heading_z**2 for r in self.rows]))),
+            "floor_over_1m": int((floor > 1.0).sum()),
+            "floor_median_m": float(np.median(floor)),
+            "floor_p90_m": float(np.percentile(floor, 90)), "floor_max_m": float(floor.max()),
+            "floor_heading_rms_deg": float(np.sqrt(np.mean(floor_th**2))),
+            "range_median_m": float(np.median([r.range_m for r in self.rows]))}
+
+    def to_json(self) -> dict:
+        return {"summary": analysis._json_figures(self.summary()),
+                "loops": [analysis._json_figures(asdict(r)) for r in self.rows]}
+
+
+def _to_map(pose: np.ndarray, pts: np.ndarray) -> np.ndarray:
+    c, s = math.cos(pose[2]), math.sin(pose[2])
+    return pts @ np.array([[c, s], [-s, c]]) + pose[:2]
+
+
+def _to_body(pose: np.ndarray, pts: np.ndarray) -> np.ndarray:
+    c, s = math.cos(pose[2]), math.sin(pose[2])
+    return (pts - pose[:2]) @ np.array([[c, -s], [s, c]])
+
+
+def audit(path: Path, config: VmnavConfig | None = None,
+          allow_truncated: bool = False) -> LoopAudit:
+    """The loop audit of recording `path` (module docstring); `config` replaces the recorded
+    one's loop parameters."""
+    import gtsam
+
+    from vmnav.services.slam import registration
+
+    found = graph_feed.last(iter_envelopes(path, allow_truncated))
+    if found is None:
+        raise RecordingError(f"{path} has no slam/graph: not a SLAM run (record an "
+                             "exploration or a mission)")
+    graph = found[0]
+    cfg = config or analysis.recorded_config(path)
+    if cfg is None:
+        raise RecordingError(f"{path} carries no vmnav.config metadata: it was not written by "
+                             "vmnav's recorder")
+    slam = cfg.slam
+    scans: dict[int, np.ndarray] = {}
+    for env in iter_envelopes(path, allow_truncated):
+        if env.topic == topics.SLAM_SCAN:
+            msg = env.decode()
+            scans[msg.key] = np.asarray(msg.points_xy, dtype=float)
+    run = analysis.load_run(path, allow_truncated)
+    truth_kf = analysis._truth_pose_at(run, np.array(graph.stamps_ns))
+    truth = {k: truth_kf[n] for n, k in enumerate(graph.keys)}
+    stamps = dict(zip(graph.keys, graph.stamps_ns, strict=True))
+
+    def imu_error(stamp: int) -> float:
+        sl = (run.imu[:, 0] > stamp - 1e9) & (run.imu[:, 0] <= stamp)
+        if not sl.any():
+            return float("nan")
+        yaw = analysis._truth_pose_at(run, run.imu[sl, 0].astype(np.int64))[:, 2]
+        return float(np.angle(np.mean(np.exp(1j * (run.imu[sl, 1] - yaw)))))
+
+    def submap(keys: range, frame: int) -> np.ndarray:
+        parts = [_to_body(truth[frame], _to_map(truth[k], scans[k]))
+                 for k in keys if k in scans and len(scans[k])]
+        return np.vstack(parts) if parts else np.zeros((0, 2))
+
+    rows = []
+    for f in graph.factors:
+        if f.kind != "loop":
+            continue
+        j, i = f.keys
+        true = gtsam.Pose2(*analysis._relative(truth[j], truth[i]))
+        cov = np.reshape(f.covariance, (3, 3))
+        vals, vecs = np.linalg.eigh(cov[:2, :2])
+        measured = vals < 10.0**2  # as analysis.loop_error_m: a free direction's sigma is huge
+        fixed, sig = vecs[:, measured], np.sqrt(vals[measured])
+        err = gtsam.Pose2.Logmap(true.between(gtsam.Pose2(*f.measurement)))
+        along = fixed.T @ err[:2]
+        src = submap(range(i - slam.loop_source_keyframes, i + 1), i)
+        tgt = submap(range(j - slam.loop_submap_keyframes, j + slam.loop_submap_keyframes + 1), j)
+        floor_m = floor_deg = rng = float("nan")
+        if len(src) >= 3 and len(tgt) >= 3:
+            normals = registration.line_normals(tgt, slam.normal_neighbors)
+            guess = tuple(float(v) for v in f.measurement)
+            m = registration.icp(src, tgt, guess, slam.icp_max_distance_m, normals=normals)
+            m = registration.icp(src, tgt, m.pose, slam.loop_refine_distance_m, normals=normals)
+            e2 = gtsam.Pose2.Logmap(true.between(gtsam.Pose2(*m.pose)))
+            floor_m, floor_deg = float(np.linalg.norm(fixed.T @ e2[:2])), math.degrees(e2[2])
+            rng = float(np.linalg.norm(src.mean(axis=0)))
+        rows.append(LoopRow(
+            old_key=int(j), new_key=int(i), dims=int(measured.sum()),
+            error_m=float(np.linalg.norm(along)), error_z=float(np.linalg.norm(along / sig)),
+            heading_error_deg=math.degrees(err[2]),
+            heading_z=float(err[2] / math.sqrt(cov[2, 2])),
+            imu_heading_error_deg=math.degrees(math.remainder(
+                imu_error(stamps[i]) - imu_error(stamps[j]), math.tau)),
+            floor_error_m=floor_m, floor_heading_error_deg=floor_deg, range_m=rng))
+    return LoopAudit(rows)
