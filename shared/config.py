@@ -284,6 +284,23 @@ class SlamConfig(_Section):
                                      "restart ends farther than this from the match, along "
                                      "the directions it fixes (more than one answer: an "
                                      "ambiguous match)")
+    loop_restart_deg: float = Field(2.0, ge=0, description="heading repeatability test: ICP "
+                                    "again, with no heading prior, from the match turned this "
+                                    "far either way (the heading prior's sigma); reject the "
+                                    "loop when it ends farther than loop_max_spread_m away "
+                                    "along the fixed directions (the points fit a valley of "
+                                    "heading and offset together, and the IMU's heading prior, "
+                                    "off by 3-4.5 deg between the marina's laps, picks its "
+                                    "end). On the nine priors: worst loop <= 1 m on 4 of 9 "
+                                    "instead of 1, NEES unchanged. 0: off")
+    loop_restart_one_direction: bool = Field(False, description="a match that fixes both "
+                                             "directions but whose restarts come back along "
+                                             "its strongest one only (a quay wall with a "
+                                             "dock's ends along it) is kept as a match of that "
+                                             "one direction (False: rejected). Off: on the "
+                                             "marina's seed 0 it doubled the loops (95 to 192, "
+                                             "the seawall's return tied to the start) and "
+                                             "the graph's RMSE rose from 5.8 to 7.6 m")
     loop_degenerate_ratio: float = Field(0.05, gt=0, lt=1, description="a match fixes only "
                                          "one direction when the other has less than this "
                                          "share of its information (a straight wall: the "

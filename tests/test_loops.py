@@ -210,3 +210,64 @@ def test_one_face_of_a_pier_laid_on_the_other_is_seen_from_the_wrong_side():
     again = south[20:] - [3.0, 0.0]
     assert registration.same_side_share(again, south, (3.0, 0.0, 0.0), 0.5, normals,
                                         tree) > 0.9
+
+
+def test_heading_restarts_tell_a_far_patch_from_structure_that_fixes_heading():
+    # a 4 m patch of wall 25 m ahead, seen twice (independent noisy samples): ICP turned 2 deg
+    # slides the match along the patch (heading and offset trade off) and stays; with a corner
+    # close by, it comes back
+    rng = np.random.default_rng(0)
+
+    def seen(n):
+        points = np.column_stack([np.full(n, 25.0), rng.uniform(-2.0, 2.0, n)])
+        return points + rng.normal(0.0, 0.1, points.shape)
+
+    src, tgt = seen(120), seen(200)
+    with_corner = (np.vstack([CORNER + rng.normal(0.0, 0.1, CORNER.shape), src]),
+                   np.vstack([CORNER + rng.normal(0.0, 0.1, CORNER.shape), tgt]))
+    for (source, target), fixes_heading in (((src, tgt), False), (with_corner, True)):
+        normals, tree = registration.line_normals(target, 20), registration.cKDTree(target)
+        match = registration.icp(source, target, (0.0, 0.0, 0.0), 2.0, normals=normals,
+                                 tree=tree)
+        match = registration.icp(source, target, match.pose, 0.5, normals=normals, tree=tree)
+        checks = list(registration.heading_restart_checks(
+            source, target, match.pose, math.radians(2.0), 2.0, 0.5, 0.3, None, normals, tree))
+        assert checks == [fixes_heading] * 2
+
+
+def test_every_verification_says_how_it_ended(laps):
+    # `outcomes`: one row per proposed candidate, none left "queued" once PCM has run, and the
+    # loops PCM took are among the verified ones
+    view, n, closer = laps
+    assert len(closer.outcomes) == closer.proposed
+    ends = {(k, j): o for k, j, o in closer.outcomes}
+    assert "queued" not in ends.values()
+    assert set(ends.values()) <= {"target points", "fitness", "same side", "restarts",
+                                  "heading restarts", "rivals", "verified"}
+    assert all(ends[(c.i, c.j)] == "verified" for c in closer.accepted)
+    rejected_by_tests = sum(o in ("same side", "restarts", "heading restarts", "rivals")
+                            for o in ends.values())
+    assert rejected_by_tests <= closer.rejected
+
+
+def test_a_match_whose_restarts_agree_across_the_quay_only_is_kept_along_it():
+    # a match that fixes both directions by its information (structure behind the quay wall
+    # pulls a little along it) but whose restarts come back across the wall only: rejected by
+    # default; with restart_one_direction kept as a match of the across-wall direction, its
+    # along-wall offset the estimate's own, and right within its sigmas
+    view, n = _two_laps(3.0)
+    strict = _run(view, _params(), range(n, 2 * n))
+    kept = _run(view, _params(loop_restart_one_direction=True), range(n, 2 * n))
+    before = {(k, j): o for k, j, o in strict.outcomes}
+    after = {(k, j): o for k, j, o in kept.outcomes}
+    downgraded = [c for c, o in before.items() if o == "restarts" and after[c] == "verified"]
+    assert downgraded
+    loops = {(c.i, c.j): c for c in kept.accepted}
+    assert any(c in loops for c in downgraded)
+    for c in downgraded:
+        if c in loops:
+            loop = loops[c]
+            assert np.linalg.eigvalsh(loop.covariance[:2, :2]).max() > 100.0  # one direction
+            true = gtsam.Pose2(*view.truth[loop.j]).between(gtsam.Pose2(*view.truth[loop.i]))
+            err = gtsam.Pose2.Logmap(true.between(loop.z))
+            assert np.all(np.abs(err) <= 3 * np.sqrt(np.diag(loop.covariance)) + 0.05)

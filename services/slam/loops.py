@@ -29,7 +29,10 @@ Verification of a match (source: the new keyframe and `source_keyframes` before 
 3. the directions the match fixes (`registration.constrained_directions`): a straight wall fixes
    the offset across it and the heading, not the position along it;
 4. repeatability: ICP restarted `restart_m` away must come back to the match, measured along the
-   fixed directions only (`registration.restart_checks`);
+   fixed directions only (`registration.restart_checks`); with `restart_rad` > 0, also from the
+   match turned by +-`restart_rad` with no heading prior (`registration.heading_restart_checks`:
+   structure seen from far off fits a valley of heading and offset together, where the IMU's
+   heading prior, biased by a few degrees between visits, picks the end);
 5. uniqueness: no rival alignment, offset by at least `rival_exclude_m` along a fixed direction
    and within 3 sigma, fits as well (`registration.rival_ratio`): a trestle's piles repeat; a
    match that fixes one direction only must be unique over `rival_max_m` whatever the sigma
@@ -95,6 +98,8 @@ class LoopParams:
     normal_neighbors: int
     coarse_points: int
     restart_m: float
+    restart_rad: float
+    restart_one_direction: bool
     max_spread_m: float
     degenerate_ratio: float
     free_sigma_m: float
@@ -130,6 +135,8 @@ class LoopParams:
             point_sigma_m=cfg.loop_point_sigma_m, icp_max_distance_m=cfg.icp_max_distance_m,
             refine_distance_m=cfg.loop_refine_distance_m, normal_neighbors=cfg.normal_neighbors,
             coarse_points=cfg.loop_coarse_points, restart_m=cfg.loop_restart_m,
+            restart_rad=math.radians(cfg.loop_restart_deg),
+            restart_one_direction=cfg.loop_restart_one_direction,
             max_spread_m=cfg.loop_max_spread_m, degenerate_ratio=cfg.loop_degenerate_ratio,
             free_sigma_m=cfg.loop_free_sigma_m, search_m=cfg.loop_search_m,
             search_max_m=cfg.loop_search_max_m, search_step_m=cfg.loop_search_step_m,
@@ -171,6 +178,9 @@ class LoopCloser:
         self._jobs: list[Generator[None, None, LoopCandidate | None]] = []
         self._verified: list[LoopCandidate] = []
         self._ambiguous = 0
+        # (new key, old key, how its verification ended: "verified" or the test it failed),
+        # for whoever asks why a revisit closed no loop (tests, offline analysis)
+        self.outcomes: list[tuple[int, int, str]] = []
 
     # -- the three calls of the SLAM core
 
@@ -211,6 +221,7 @@ class LoopCloser:
                 chosen.append(j)
                 self.proposed += 1
                 self._jobs.append(self._verify(key, j, source, view))
+                self.outcomes.append((key, j, "queued"))
         if not p.spread_over_ticks:
             while self.step():
                 pass
@@ -238,6 +249,13 @@ class LoopCloser:
 
     # -- verification
 
+    def _ended(self, key: int, j: int, outcome: str) -> None:
+        """Record how the verification of `key` against `j` ended (`outcomes`)."""
+        for n in range(len(self.outcomes) - 1, -1, -1):
+            if self.outcomes[n][:2] == (key, j):
+                self.outcomes[n] = (key, j, outcome)
+                break
+
     def _verify(self, key: int, j: int, source: np.ndarray, view: GraphView
                 ) -> Generator[None, None, LoopCandidate | None]:
         """Verify the match of keyframe `key`'s source to old keyframe `j`, yielding between
@@ -250,7 +268,7 @@ class LoopCloser:
         target = view.submap(range(max(lo, j - span),
                                    min(hi, key - p.min_separation + 1, j + span + 1)), old)
         if len(target) < p.min_points:
-            return None
+            return self._ended(key, j, "target points")
         # the position from the estimate; the relative heading from the IMU, whose heading is
         # absolute (its bias wanders by about heading_sigma between visits), where the
         # estimate's heading random-walks with the odometry's and ICP's between loops
@@ -284,22 +302,46 @@ class LoopCloser:
         match = align(start, source)
         match = registration.score(source, target, match.pose, p.icp_max_distance_m, tree)
         if match.fitness < p.min_fitness or match.inliers < p.min_points:
-            return None
+            return self._ended(key, j, "fitness")
         if registration.same_side_share(source, target, match.pose, p.icp_max_distance_m,
                                         normals, tree) < p.min_same_side:
             self._ambiguous += 1
-            return None
+            return self._ended(key, j, "same side")
         fixed = registration.constrained_directions(
             source, target, match.pose, p.icp_max_distance_m, normals, tree, p.degenerate_ratio,
             heading_weight=weight)
         # repeatability along the fixed directions: from starts around the match, ICP must come
         # back to it (an arc of a pen: where ICP ends depends on where it starts)
-        for agrees in registration.restart_checks(align, match.pose, p.restart_m,
-                                                  p.max_spread_m, fixed):
+        ends = []
+        for start in registration.restart_poses(match.pose, p.restart_m):
             yield
-            if not agrees:
+            ends.append(align(start).pose)
+            if not registration.returns_to(ends[-1], match.pose, p.max_spread_m, fixed) \
+                    and not (p.restart_one_direction and len(fixed) == 2):
                 self._ambiguous += 1
-                return None
+                return self._ended(key, j, "restarts")
+        if not all(registration.returns_to(e, match.pose, p.max_spread_m, fixed) for e in ends):
+            # a match that fixes both directions by its information but comes back along one
+            # only (a quay wall with a dock's ends along it: the ends pull weakly, and ICP slides
+            # between them): judged, and measured, along that one direction
+            fixed = registration.strongest_direction(
+                source, target, match.pose, p.icp_max_distance_m, normals, tree,
+                heading_weight=weight)
+            if not all(registration.returns_to(e, match.pose, p.max_spread_m, fixed)
+                       for e in ends):
+                self._ambiguous += 1
+                return self._ended(key, j, "restarts")
+        # the same in heading, on the points alone: turned either way and aligned with no
+        # heading prior, the match must come back along the fixed directions (a wall seen from
+        # far off fits a valley of heading and offset together; the prior picks its end)
+        if p.restart_rad > 0:
+            for agrees in registration.heading_restart_checks(
+                    thin, target, match.pose, p.restart_rad, p.icp_max_distance_m,
+                    p.refine_distance_m, p.max_spread_m, fixed, normals, tree):
+                yield
+                if not agrees:
+                    self._ambiguous += 1
+                    return self._ended(key, j, "heading restarts")
         yield
         # uniqueness: within the region the estimate allows (3 sigma), no rival alignment
         # along the fixed directions as good (repeated structure: only the prior picks)
@@ -313,9 +355,10 @@ class LoopCloser:
                                     p.refine_distance_m, p.rival_exclude_m,
                                     directions=fixed) > p.max_rival_ratio:
             self._ambiguous += 1
-            return None
+            return self._ended(key, j, "rivals")
         yield
         z, cov = self._measurement(source, target, match, guess, fixed, normals, tree)
+        self._ended(key, j, "verified")
         return LoopCandidate(key, j, gtsam.Pose2(*z), cov, key)
 
     def _measurement(self, source: np.ndarray, target: np.ndarray, match: registration.Match,

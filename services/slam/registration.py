@@ -230,16 +230,40 @@ def constrained_directions(source: np.ndarray, target: np.ndarray,
     direction carries less than `degenerate_ratio` of the stronger one's information (a
     straight wall: the slide along it costs nothing), only the stronger direction is fixed;
     else both are (the identity)."""
-    r, J = _point_to_line(source, target, normals, tree, pose, max_distance_m)
-    if len(r) < 3:
+    info = _translation_information(source, target, pose, max_distance_m, normals, tree,
+                                    heading_weight)
+    if info is None:
         return np.eye(2)
-    H = J.T @ J
-    H[2, 2] += heading_weight
-    Htt = H[:2, :2] - np.outer(H[:2, 2], H[2, :2]) / max(H[2, 2], 1e-12)
-    vals, vecs = np.linalg.eigh(Htt)
+    vals, vecs = info
     if vals[0] >= degenerate_ratio * max(vals[1], 1e-12):
         return np.eye(2)
     return vecs[:, 1][None, :]
+
+
+def strongest_direction(source: np.ndarray, target: np.ndarray,
+                        pose: tuple[float, float, float], max_distance_m: float,
+                        normals: np.ndarray, tree: cKDTree, heading_weight: float = 0.0
+                        ) -> np.ndarray:
+    """The translation direction (a unit row, target frame) that an aligned match fixes best:
+    across the wall of a quay with a dock's ends along it."""
+    info = _translation_information(source, target, pose, max_distance_m, normals, tree,
+                                    heading_weight)
+    return np.array([[1.0, 0.0]]) if info is None else info[1][:, 1][None, :]
+
+
+def _translation_information(source: np.ndarray, target: np.ndarray,
+                             pose: tuple[float, float, float], max_distance_m: float,
+                             normals: np.ndarray, tree: cKDTree, heading_weight: float
+                             ) -> tuple[np.ndarray, np.ndarray] | None:
+    """Eigenvalues (ascending) and eigenvectors of the point-to-line information on the
+    translation, the heading marginalised out (Schur complement), or None without points."""
+    r, J = _point_to_line(source, target, normals, tree, pose, max_distance_m)
+    if len(r) < 3:
+        return None
+    H = J.T @ J
+    H[2, 2] += heading_weight
+    Htt = H[:2, :2] - np.outer(H[:2, 2], H[2, :2]) / max(H[2, 2], 1e-12)
+    return np.linalg.eigh(Htt)
 
 
 def restarts_agree(align: Callable[[tuple[float, float, float]], Match],
@@ -260,6 +284,24 @@ def restart_checks(align: Callable[[tuple[float, float, float]], Match],
     """The repeatability test one restart at a time (a caller may pause between them)."""
     for start in restart_poses(pose, distance_m):
         yield returns_to(align(start).pose, pose, max_spread_m, directions)
+
+
+def heading_restart_checks(source: np.ndarray, target: np.ndarray,
+                           pose: tuple[float, float, float], turn_rad: float,
+                           max_distance_m: float, refine_distance_m: float, max_spread_m: float,
+                           directions: np.ndarray | None, normals: np.ndarray, tree: cKDTree
+                           ) -> Iterator[bool]:
+    """The repeatability test in heading, on the points alone: from `pose` turned by
+    +-`turn_rad`, ICP with no heading prior must come back within `max_spread_m` of `pose`
+    (along `directions` only). Structure seen from far off fixes heading and offset only
+    together: turned, the match slides along a valley of equally good fits, and a heading prior
+    (the IMU's, biased by a few degrees between visits) is what picks where it ends. One check
+    at a time, as `restart_checks`."""
+    x, y, th = pose
+    for turn in (turn_rad, -turn_rad):
+        m = icp(source, target, (x, y, th + turn), max_distance_m, normals=normals, tree=tree)
+        m = icp(source, target, m.pose, refine_distance_m, normals=normals, tree=tree)
+        yield returns_to(m.pose, pose, max_spread_m, directions)
 
 
 def restart_poses(pose: tuple[float, float, float], distance_m: float
