@@ -18,6 +18,11 @@ def loops(
                                            "every loop")] = False,
     allow_truncated: Annotated[bool, typer.Option(help="audit the readable part of a file "
                                                   "cut short instead of failing")] = False,
+    why: Annotated[bool, typer.Option("--why", help="also re-run SLAM on the recording and "
+                                      "count how every candidate's verification ended (the "
+                                      "test it failed, or verified), per stretch of 50 "
+                                      "keyframes: why a revisit closed no loop (minutes on "
+                                      "an exploration)")] = False,
 ) -> None:
     """Audit the accepted loop closures of a SLAM recording against its truth: each loop's
     error along what it measures (m and its own sigmas), its heading error, the IMU's relative
@@ -27,8 +32,12 @@ def loops(
 
     with console.status(f"auditing the loops of {file} (re-matching each on true poses)"):
         result = audit(file, allow_truncated=allow_truncated)
+    checks = _verifications(file) if why else None
     if json_out:
-        print_json(result.to_json())
+        data = result.to_json()
+        if checks is not None:
+            data["verifications"] = _why_json(checks)
+        print_json(data)
         return
     s = result.summary()
     if not s["loops"]:
@@ -55,3 +64,46 @@ def loops(
                       f"{r.imu_heading_error_deg:+.2f}", f"{r.floor_error_m:.2f}",
                       f"{r.floor_heading_error_deg:+.2f}", f"{r.range_m:.1f}")
     out.print(table)
+    if checks is not None:
+        _print_why(checks)
+
+
+def _verifications(file):  # type: ignore[no-untyped-def]
+    from rich.progress import BarColumn, Progress, TextColumn, TimeRemainingColumn
+
+    from vmnav.shared.loop_audit import verifications
+
+    with Progress(TextColumn("re-running SLAM on the recording"), BarColumn(),
+                  TextColumn("{task.percentage:>3.0f}%"), TimeRemainingColumn(),
+                  console=console, transient=True) as progress:
+        task = progress.add_task("slam", total=None)
+
+        def on_tick(k: int, ticks: int) -> None:
+            if k % 200 == 0 or k + 1 == ticks:
+                progress.update(task, completed=k + 1, total=ticks)
+
+        return verifications(file, on_tick)
+
+
+def _why_json(rows):  # type: ignore[no-untyped-def]
+    from collections import Counter
+
+    from vmnav.shared.loop_audit import stretches
+
+    return {"outcomes": dict(Counter(r.outcome for r in rows)),
+            "stretches": [{"first_key": a, "last_key": b, "x_m": round(x, 1),
+                           "y_m": round(y, 1), "outcomes": dict(c)}
+                          for a, b, x, y, c in stretches(rows)]}
+
+
+def _print_why(rows) -> None:  # type: ignore[no-untyped-def]
+    from collections import Counter
+
+    from vmnav.shared.loop_audit import stretches
+
+    total = Counter(r.outcome for r in rows)
+    out.print(f"{len(rows)} loop candidates verified: " + ", ".join(
+        f"{n} {o}" for o, n in total.most_common()), highlight=False)
+    for a, b, x, y, counts in stretches(rows):
+        out.print(f"  keyframes {a}-{b} near ({x:.0f}, {y:.0f}) m: " + ", ".join(
+            f"{n} {o}" for o, n in counts.most_common()), highlight=False)

@@ -17,11 +17,18 @@ For each loop factor of the final graph:
 
 It reads only the recording (truth, IMU, slam/scan, the last slam/graph) and the loop parameters of
 the config recorded in it.
+
+`verifications` answers the other question, why a revisit closed no loop: it re-runs SLAM on the
+recording (`shared/offline.py`, the same outputs as the recorded run's) and returns how the
+verification of every candidate ended (`LoopCloser.outcomes`: the test it failed, or verified),
+with where the vehicle truly was.
 """
 
 from __future__ import annotations
 
 import math
+from collections import Counter
+from collections.abc import Callable
 from dataclasses import asdict, dataclass
 from pathlib import Path
 
@@ -160,3 +167,49 @@ def audit(path: Path, config: VmnavConfig | None = None,
                 imu_error(stamps[i]) - imu_error(stamps[j]), math.tau)),
             floor_error_m=floor_m, floor_heading_error_deg=floor_deg, range_m=rng))
     return LoopAudit(rows)
+
+
+@dataclass(frozen=True)
+class Verification:
+    new_key: int
+    old_key: int
+    outcome: str  # "verified", or the test it failed (services/slam/loops.py, LoopCloser)
+    x_m: float  # where the vehicle truly was at the new keyframe
+    y_m: float
+
+
+def verifications(path: Path, on_tick: Callable[[int, int], None] | None = None
+                  ) -> list[Verification]:
+    """How SLAM's verification of every loop candidate of recording `path` ended: SLAM re-run
+    on its recorded inputs with its recorded config (`on_tick(k, ticks)` after each tick)."""
+    from vmnav.services.slam.loops import LoopCloser
+    from vmnav.shared.offline import Rerun, rerun_config
+    from vmnav.shared.wiring import RunContext
+
+    cfg = rerun_config(path)
+    rerun = Rerun(path, "slam", RunContext("loops-why", cfg, ("slam",)))
+    closer = getattr(rerun.service, "loops", None)
+    if not isinstance(closer, LoopCloser):
+        raise RecordingError(f"{path}: its slam service has no LoopCloser to ask")
+    for _ in rerun.outputs(on_tick):
+        pass
+    run = analysis.load_run(path)
+    stamps = np.array([kf.stamp_ns for kf in rerun.service.keyframes])  # type: ignore[attr-defined]
+    truth = analysis._truth_pose_at(run, stamps) if len(stamps) else np.zeros((0, 3))
+    # a candidate still queued was proposed at the last keyframe: the run ended before its turn
+    return [Verification(k, j, "run ended" if outcome == "queued" else outcome,
+                         float(truth[k][0]), float(truth[k][1]))
+            for k, j, outcome in closer.outcomes]
+
+
+def stretches(rows: list[Verification], keyframes_per_stretch: int = 50
+              ) -> list[tuple[int, int, float, float, Counter[str]]]:
+    """The outcomes counted per stretch of `keyframes_per_stretch` new keyframes, in route order:
+    (first key, last key, mean true x, mean true y of its candidates, counts)."""
+    groups: dict[int, list[Verification]] = {}
+    for r in rows:
+        groups.setdefault(r.new_key // keyframes_per_stretch, []).append(r)
+    return [(g * keyframes_per_stretch, (g + 1) * keyframes_per_stretch - 1,
+             float(np.mean([r.x_m for r in rs])), float(np.mean([r.y_m for r in rs])),
+             Counter(r.outcome for r in rs))
+            for g, rs in sorted(groups.items())]

@@ -281,3 +281,22 @@ def test_loop_audit_of_a_run_without_slam_is_a_clear_error(tmp_path):
     proc = run_cli("loops", str(path))
     assert proc.returncode != 0 and "Traceback" not in proc.stderr
     assert "no slam/graph" in proc.stderr
+
+
+def test_loops_why_reruns_slam_and_says_how_every_candidate_ended(laps_run):
+    # the re-run is the recorded SLAM: every loop of the recording was verified in it, and
+    # no candidate is left without an outcome but those of the last keyframe
+    from vmnav.shared.loop_audit import stretches, verifications
+
+    path = laps_run[0]
+    graph, _ = graph_feed.last(iter_envelopes(path))
+    rows = verifications(path)
+    ended = {(r.new_key, r.old_key): r.outcome for r in rows}
+    loops = [tuple(f.keys) for f in graph.factors if f.kind == "loop"]
+    assert loops and all(ended[(i, j)] == "verified" for j, i in loops)
+    assert "queued" not in ended.values()
+    assert all(r.new_key >= max(graph.keys) for r in rows if r.outcome == "run ended")
+    assert sum(sum(c.values()) for *_, c in stretches(rows)) == len(rows)
+    data = json.loads(run_cli("loops", str(path), "--why", "--json", check=True).stdout)
+    assert sum(data["verifications"]["outcomes"].values()) == len(rows)
+    assert data["verifications"]["outcomes"].get("verified", 0) >= len(loops)

@@ -178,8 +178,9 @@ class LoopCloser:
         self._jobs: list[Generator[None, None, LoopCandidate | None]] = []
         self._verified: list[LoopCandidate] = []
         self._ambiguous = 0
-        # (new key, old key, how its verification ended: "verified" or the test it failed),
-        # for whoever asks why a revisit closed no loop (tests, offline analysis)
+        # (new key, old key, how its verification ended: "verified" or the test it failed;
+        # "queued" until it ends), for whoever asks why a revisit closed no loop (vmnav loops
+        # --why, tests)
         self.outcomes: list[tuple[int, int, str]] = []
 
     # -- the three calls of the SLAM core
