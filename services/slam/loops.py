@@ -29,8 +29,9 @@ Verification of a match (source: the new keyframe and `source_keyframes` before 
 3. the directions the match fixes (`registration.constrained_directions`): a straight wall fixes
    the offset across it and the heading, not the position along it;
 4. repeatability: ICP restarted `restart_m` away must come back to the match, measured along the
-   fixed directions only (`registration.restart_checks`); with `restart_rad` > 0, also from the
-   match turned by +-`restart_rad` with no heading prior (`registration.heading_restart_checks`:
+   fixed directions only (`registration.restart_ends`, `returns_to`); with `restart_rad` > 0,
+   also from the match turned by +-`restart_rad` with no heading prior
+   (`registration.heading_restart_checks`:
    structure seen from far off fits a valley of heading and offset together, where the IMU's
    heading prior, biased by a few degrees between visits, picks the end);
 5. uniqueness: no rival alignment, offset by at least `rival_exclude_m` along a fixed direction
@@ -314,10 +315,10 @@ class LoopCloser:
         # repeatability along the fixed directions: from starts around the match, ICP must come
         # back to it (an arc of a pen: where ICP ends depends on where it starts)
         ends = []
-        for start in registration.restart_poses(match.pose, p.restart_m):
+        for end in registration.restart_ends(align, match.pose, p.restart_m):
             yield
-            ends.append(align(start).pose)
-            if not registration.returns_to(ends[-1], match.pose, p.max_spread_m, fixed) \
+            ends.append(end)
+            if not registration.returns_to(end, match.pose, p.max_spread_m, fixed) \
                     and not (p.restart_one_direction and len(fixed) == 2):
                 self._ambiguous += 1
                 return self._ended(key, j, "restarts")

@@ -7,9 +7,10 @@
 * `rival_ratio`: how distinct a match is (the best shifted alternative's score over its own).
 * `same_side_share`: whether both sensors see the matched surfaces from the same side.
 * `constrained_directions`: the translation directions a match fixes (a straight wall: only the
-  one across it).
-* `restarts_agree` / `restart_checks`: the repeatability test of a match (ICP from several
-  starts ends in one place, measured along the fixed directions).
+  one across it); `strongest_direction`: the one it fixes best.
+* `restarts_agree` / `restart_checks` / `restart_ends`: the repeatability test of a match (ICP
+  from several starts ends in one place, measured along the fixed directions);
+  `heading_restart_checks`: the same from the match turned either way, on the points alone.
 * `match_covariance`: the covariance of an aligned match from the point-to-line Hessian,
   Sigma = s^2 (sum J_i^T J_i)^-1 with J_i = n_i^T [I, R'(th) p_i] and s^2 the mean residual.
 
@@ -282,8 +283,17 @@ def restart_checks(align: Callable[[tuple[float, float, float]], Match],
                    max_spread_m: float, directions: np.ndarray | None = None
                    ) -> Iterator[bool]:
     """The repeatability test one restart at a time (a caller may pause between them)."""
+    for end in restart_ends(align, pose, distance_m):
+        yield returns_to(end, pose, max_spread_m, directions)
+
+
+def restart_ends(align: Callable[[tuple[float, float, float]], Match],
+                 pose: tuple[float, float, float], distance_m: float
+                 ) -> Iterator[tuple[float, float, float]]:
+    """Where `align` ends from each start of the repeatability test (`restart_poses`), one at
+    a time: a caller that judges them along more than one set of directions keeps them."""
     for start in restart_poses(pose, distance_m):
-        yield returns_to(align(start).pose, pose, max_spread_m, directions)
+        yield align(start).pose
 
 
 def heading_restart_checks(source: np.ndarray, target: np.ndarray,
