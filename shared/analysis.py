@@ -246,18 +246,27 @@ def aligned_rmse_m(est_xy: np.ndarray, truth_xy: np.ndarray) -> float:
     return float(np.sqrt(np.mean(np.sum((a @ rot.T - b) ** 2, axis=1))))
 
 
-def loop_error_m(f: Any, truth_j: np.ndarray, truth_i: np.ndarray,
-                 free_sigma_m: float = 10.0) -> float:
-    """How far a loop factor's measurement lies from the true relative pose, along the
-    directions it measures: a match of a straight wall fixes only the offset across it, and its
-    factor's sigma along the wall (> `free_sigma_m`) says it measures nothing there."""
+def loop_residual(f: Any, truth_j: np.ndarray, truth_i: np.ndarray,
+                  free_sigma_m: float = 10.0) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """A loop factor's measurement against the true relative pose: the error (x, y, theta in
+    GTSAM's tangent space), the translation directions it measures (unit columns) and its sigma
+    along each. A match of a straight wall fixes only the offset across it: its factor's sigma
+    along the wall (> `free_sigma_m`) says it measures nothing there."""
     import gtsam
 
     true = gtsam.Pose2(*_relative(truth_j, truth_i))
-    err = gtsam.Pose2.Logmap(true.between(gtsam.Pose2(*f.measurement)))[:2]
+    err = gtsam.Pose2.Logmap(true.between(gtsam.Pose2(*f.measurement)))
     vals, vecs = np.linalg.eigh(np.reshape(f.covariance, (3, 3))[:2, :2])
-    fixed = vecs[:, vals < free_sigma_m**2]
-    return float(np.linalg.norm(fixed.T @ err))
+    measured = vals < free_sigma_m**2
+    return err, vecs[:, measured], np.sqrt(vals[measured])
+
+
+def loop_error_m(f: Any, truth_j: np.ndarray, truth_i: np.ndarray,
+                 free_sigma_m: float = 10.0) -> float:
+    """How far a loop factor's measurement lies from the true relative pose, along the
+    directions it measures (`loop_residual`)."""
+    err, fixed, _ = loop_residual(f, truth_j, truth_i, free_sigma_m)
+    return float(np.linalg.norm(fixed.T @ err[:2]))
 
 
 @dataclass

@@ -35,7 +35,6 @@ from pathlib import Path
 import numpy as np
 
 from vmnav.shared import analysis, graph_feed, topics
-from vmnav.shared.config import VmnavConfig
 from vmnav.shared.errors import RecordingError
 from vmnav.shared.recording import iter_envelopes
 
@@ -85,39 +84,29 @@ class LoopAudit:
                 "loops": [analysis._json_figures(asdict(r)) for r in self.rows]}
 
 
-def _to_map(pose: np.ndarray, pts: np.ndarray) -> np.ndarray:
-    c, s = math.cos(pose[2]), math.sin(pose[2])
-    return pts @ np.array([[c, s], [-s, c]]) + pose[:2]
-
-
-def _to_body(pose: np.ndarray, pts: np.ndarray) -> np.ndarray:
-    c, s = math.cos(pose[2]), math.sin(pose[2])
-    return (pts - pose[:2]) @ np.array([[c, -s], [s, c]])
-
-
-def audit(path: Path, config: VmnavConfig | None = None,
-          allow_truncated: bool = False) -> LoopAudit:
-    """The loop audit of recording `path` (module docstring); `config` replaces the recorded
-    one's loop parameters."""
+def audit(path: Path, allow_truncated: bool = False) -> LoopAudit:
+    """The loop audit of recording `path` (module docstring), with the loop parameters of the
+    config recorded in it."""
     import gtsam
 
     from vmnav.services.slam import registration
 
-    found = graph_feed.last(iter_envelopes(path, allow_truncated))
-    if found is None:
-        raise RecordingError(f"{path} has no slam/graph: not a SLAM run (record an "
-                             "exploration or a mission)")
-    graph = found[0]
-    cfg = config or analysis.recorded_config(path)
+    cfg = analysis.recorded_config(path)
     if cfg is None:
         raise RecordingError(f"{path} carries no vmnav.config metadata: it was not written by "
                              "vmnav's recorder")
     slam = cfg.slam
+    graph = None
     scans: dict[int, np.ndarray] = {}
     for env in iter_envelopes(path, allow_truncated):
-        if env.topic == topics.SLAM_SCAN:
+        if env.topic in graph_feed.TOPICS:
+            graph = graph_feed.follow(graph, env)
+        elif env.topic == topics.SLAM_SCAN:
             msg = env.decode()
             scans[msg.key] = np.asarray(msg.points_xy, dtype=float)
+    if graph is None:
+        raise RecordingError(f"{path} has no slam/graph: not a SLAM run (record an "
+                             "exploration or a mission)")
     run = analysis.load_run(path, allow_truncated)
     truth_kf = analysis._truth_pose_at(run, np.array(graph.stamps_ns))
     truth = {k: truth_kf[n] for n, k in enumerate(graph.keys)}
@@ -131,7 +120,9 @@ def audit(path: Path, config: VmnavConfig | None = None,
         return float(np.angle(np.mean(np.exp(1j * (run.imu[sl, 1] - yaw)))))
 
     def submap(keys: range, frame: int) -> np.ndarray:
-        parts = [_to_body(truth[frame], _to_map(truth[k], scans[k]))
+        # keyframe k's points in `frame`'s frame, laid out on the true poses
+        parts = [registration.transform(scans[k], tuple(analysis._relative(truth[frame],
+                                                                            truth[k])))
                  for k in keys if k in scans and len(scans[k])]
         return np.vstack(parts) if parts else np.zeros((0, 2))
 
@@ -140,12 +131,9 @@ def audit(path: Path, config: VmnavConfig | None = None,
         if f.kind != "loop":
             continue
         j, i = f.keys
+        err, fixed, sig = analysis.loop_residual(f, truth[j], truth[i])
         true = gtsam.Pose2(*analysis._relative(truth[j], truth[i]))
         cov = np.reshape(f.covariance, (3, 3))
-        vals, vecs = np.linalg.eigh(cov[:2, :2])
-        measured = vals < 10.0**2  # as analysis.loop_error_m: a free direction's sigma is huge
-        fixed, sig = vecs[:, measured], np.sqrt(vals[measured])
-        err = gtsam.Pose2.Logmap(true.between(gtsam.Pose2(*f.measurement)))
         along = fixed.T @ err[:2]
         src = submap(range(i - slam.loop_source_keyframes, i + 1), i)
         tgt = submap(range(j - slam.loop_submap_keyframes, j + slam.loop_submap_keyframes + 1), j)
@@ -159,7 +147,7 @@ def audit(path: Path, config: VmnavConfig | None = None,
             floor_m, floor_deg = float(np.linalg.norm(fixed.T @ e2[:2])), math.degrees(e2[2])
             rng = float(np.linalg.norm(src.mean(axis=0)))
         rows.append(LoopRow(
-            old_key=int(j), new_key=int(i), dims=int(measured.sum()),
+            old_key=int(j), new_key=int(i), dims=int(fixed.shape[1]),
             error_m=float(np.linalg.norm(along)), error_z=float(np.linalg.norm(along / sig)),
             heading_error_deg=math.degrees(err[2]),
             heading_z=float(err[2] / math.sqrt(cov[2, 2])),

@@ -222,8 +222,8 @@ class LoopCloser:
             if all(abs(j - c) > p.submap_keyframes for c in chosen):
                 chosen.append(j)
                 self.proposed += 1
-                self._jobs.append(self._verify(key, j, source, view))
                 self.outcomes.append((key, j, "queued"))
+                self._jobs.append(self._verify(len(self.outcomes) - 1, key, j, source, view))
         if not p.spread_over_ticks:
             while self.step():
                 pass
@@ -251,17 +251,15 @@ class LoopCloser:
 
     # -- verification
 
-    def _ended(self, key: int, j: int, outcome: str) -> None:
-        """Record how the verification of `key` against `j` ended (`outcomes`)."""
-        for n in range(len(self.outcomes) - 1, -1, -1):
-            if self.outcomes[n][:2] == (key, j):
-                self.outcomes[n] = (key, j, outcome)
-                break
+    def _ended(self, row: int, outcome: str) -> None:
+        """Record how the verification of `outcomes[row]` ended."""
+        key, j, _ = self.outcomes[row]
+        self.outcomes[row] = (key, j, outcome)
 
-    def _verify(self, key: int, j: int, source: np.ndarray, view: GraphView
+    def _verify(self, row: int, key: int, j: int, source: np.ndarray, view: GraphView
                 ) -> Generator[None, None, LoopCandidate | None]:
         """Verify the match of keyframe `key`'s source to old keyframe `j`, yielding between
-        stages."""
+        stages; how it ends goes to `outcomes[row]`."""
         p = self.p
         old = view.pose(j)
         span = p.submap_keyframes
@@ -270,7 +268,7 @@ class LoopCloser:
         target = view.submap(range(max(lo, j - span),
                                    min(hi, key - p.min_separation + 1, j + span + 1)), old)
         if len(target) < p.min_points:
-            return self._ended(key, j, "target points")
+            return self._ended(row, "target points")
         # the position from the estimate; the relative heading from the IMU, whose heading is
         # absolute (its bias wanders by about heading_sigma between visits), where the
         # estimate's heading random-walks with the odometry's and ICP's between loops
@@ -304,11 +302,11 @@ class LoopCloser:
         match = align(start, source)
         match = registration.score(source, target, match.pose, p.icp_max_distance_m, tree)
         if match.fitness < p.min_fitness or match.inliers < p.min_points:
-            return self._ended(key, j, "fitness")
+            return self._ended(row, "fitness")
         if registration.same_side_share(source, target, match.pose, p.icp_max_distance_m,
                                         normals, tree) < p.min_same_side:
             self._ambiguous += 1
-            return self._ended(key, j, "same side")
+            return self._ended(row, "same side")
         fixed = registration.constrained_directions(
             source, target, match.pose, p.icp_max_distance_m, normals, tree, p.degenerate_ratio,
             heading_weight=weight)
@@ -321,7 +319,7 @@ class LoopCloser:
             if not registration.returns_to(end, match.pose, p.max_spread_m, fixed) \
                     and not (p.restart_one_direction and len(fixed) == 2):
                 self._ambiguous += 1
-                return self._ended(key, j, "restarts")
+                return self._ended(row, "restarts")
         if not all(registration.returns_to(e, match.pose, p.max_spread_m, fixed) for e in ends):
             # a match that fixes both directions by its information but comes back along one
             # only (a quay wall with a dock's ends along it: the ends pull weakly, and ICP slides
@@ -332,7 +330,7 @@ class LoopCloser:
             if not all(registration.returns_to(e, match.pose, p.max_spread_m, fixed)
                        for e in ends):
                 self._ambiguous += 1
-                return self._ended(key, j, "restarts")
+                return self._ended(row, "restarts")
         # the same in heading, on the points alone: turned either way and aligned with no
         # heading prior, the match must come back along the fixed directions (a wall seen from
         # far off fits a valley of heading and offset together; the prior picks its end)
@@ -343,7 +341,7 @@ class LoopCloser:
                 yield
                 if not agrees:
                     self._ambiguous += 1
-                    return self._ended(key, j, "heading restarts")
+                    return self._ended(row, "heading restarts")
         yield
         # uniqueness: within the region the estimate allows (3 sigma), no rival alignment
         # along the fixed directions as good (repeated structure: only the prior picks)
@@ -357,10 +355,10 @@ class LoopCloser:
                                     p.refine_distance_m, p.rival_exclude_m,
                                     directions=fixed) > p.max_rival_ratio:
             self._ambiguous += 1
-            return self._ended(key, j, "rivals")
+            return self._ended(row, "rivals")
         yield
         z, cov = self._measurement(source, target, match, guess, fixed, normals, tree)
-        self._ended(key, j, "verified")
+        self._ended(row, "verified")
         return LoopCandidate(key, j, gtsam.Pose2(*z), cov, key)
 
     def _measurement(self, source: np.ndarray, target: np.ndarray, match: registration.Match,
