@@ -236,6 +236,10 @@ class SlamConfig(_Section):
         (0.3, 0.3, 0.02), description="m, m, rad. Bruce publishes (0.1, 0.1, 0.01); on vmnav's "
         "simulated sonar, sequential ICP errs by 0.15-0.35 m (median) per keyframe, and a "
         "tighter noise lets that error override the much better DVL odometry")
+    dead_reckoning_bias: bool = Field(True, description="dead reckoning estimates the AHRS "
+                                      "heading's bias as a state (Gauss-Markov, the sigma and "
+                                      "correlation time of sim.imu, the sensor's spec) instead "
+                                      "of following it: services/slam/ekf.py")
     heading_sigma_rad: float = Field(0.0, ge=0, description="absolute heading factor per "
                                      "keyframe from the IMU, rad; 0 (default): none, the "
                                      "paper's model (prior, odometry, ICP and loop factors "

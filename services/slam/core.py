@@ -252,7 +252,8 @@ class Slam:
         return self.marginals.get(key, np.zeros((3, 3)))
 
     def heading(self, key: int) -> float:
-        # dead reckoning's heading is the IMU's (a prior's keyframes: their smoothed heading)
+        # dead reckoning's heading: the IMU's, less the bias it estimates with
+        # slam.dead_reckoning_bias (a prior's keyframes: their smoothed heading)
         return self.keyframes[key].dr.theta()
 
     def _compute_marginal(self, key: int) -> None:

@@ -1,11 +1,24 @@
-"""Dead reckoning: an extended Kalman filter (filterpy) on (x, y, yaw).
+"""Dead reckoning: an extended Kalman filter (filterpy) on (x, y, yaw), or (x, y, yaw, b) with
+the AHRS heading's bias b as a state.
 
 Predict with each DVL sample, body velocity rotated by the current heading and the latest IMU yaw
-rate; update with each IMU heading. The heading's slow bias is unobservable here: that is the
-drift SLAM removes.
+rate; update with each IMU heading.
 
     x_k+1 = x_k + R(yaw) [u, v] dt,  yaw_k+1 = yaw_k + r dt
     F = [[1, 0, -(sin(yaw) u + cos(yaw) v) dt], [0, 1, (cos(yaw) u - sin(yaw) v) dt], [0, 0, 1]]
+
+Without the bias state the AHRS heading is taken as unbiased, so the filter's heading follows
+its slowly wandering bias. With it (`bias_sigma_rad` > 0), the bias is a first-order
+Gauss-Markov process of that stationary sigma and correlation time, as the sensor's spec gives
+it, and the AHRS measures yaw + b:
+
+    b_k+1 = exp(-dt / tau) b_k  (+ noise of variance sigma_b^2 (1 - exp(-2 dt / tau))),
+    z = yaw + b,  H = [0, 0, 1, 1]
+
+The yaw-rate gyro carries the heading between AHRS samples, and a start heading known better
+than the bias lets the filter tell the two apart for as long as the gyro's random walk stays
+below the bias's sigma (about 15 min on vmnav's IMU). What the filter cannot tell apart is the
+drift SLAM removes.
 """
 
 from __future__ import annotations
@@ -20,10 +33,15 @@ from vmnav.shared.geometry import rotation, wrap_angle
 
 class DeadReckoning:
     def __init__(self, start: tuple[float, float, float], start_sigmas: tuple[float, ...],
-                 dvl_sigma_mps: float, yaw_sigma_rad: float, yaw_rate_sigma_radps: float) -> None:
-        self.ekf = ExtendedKalmanFilter(dim_x=3, dim_z=1)
-        self.ekf.x = np.array(start, dtype=float)
-        self.ekf.P = np.diag(np.square(start_sigmas))
+                 dvl_sigma_mps: float, yaw_sigma_rad: float, yaw_rate_sigma_radps: float,
+                 bias_sigma_rad: float = 0.0, bias_tau_s: float = math.inf) -> None:
+        self.with_bias = bias_sigma_rad > 0
+        self.bias_sigma, self.bias_tau = bias_sigma_rad, bias_tau_s
+        n = 4 if self.with_bias else 3
+        self.ekf = ExtendedKalmanFilter(dim_x=n, dim_z=1)
+        self.ekf.x = np.concatenate([np.asarray(start, dtype=float), np.zeros(n - 3)])
+        self.ekf.P = np.diag(np.square([*start_sigmas, bias_sigma_rad][:n]))
+        self._h = np.array([[0.0, 0.0, 1.0, 1.0][:n]])
         self.ekf.R = np.array([[yaw_sigma_rad**2]])
         self.q_uv = dvl_sigma_mps**2
         self.q_r = yaw_rate_sigma_radps**2
@@ -33,7 +51,13 @@ class DeadReckoning:
 
     @property
     def pose(self) -> np.ndarray:
-        return self.ekf.x.copy()
+        """(x, y, yaw): the vehicle's, without the bias."""
+        return self.ekf.x[:3].copy()
+
+    @property
+    def bias_rad(self) -> float:
+        """The AHRS heading bias the filter estimates (0 without the bias state)."""
+        return float(self.ekf.x[3]) if self.with_bias else 0.0
 
     def on_dvl(self, stamp_ns: int, u: float, v: float) -> None:
         if self.last_ns is None:
@@ -41,21 +65,42 @@ class DeadReckoning:
             return
         dt = (stamp_ns - self.last_ns) / 1e9
         self.last_ns = stamp_ns
-        x, y, yaw = self.ekf.x
+        if self.with_bias:
+            self._predict_with_bias(dt, u, v)
+        else:
+            x, y, yaw = self.ekf.x
+            c, s = math.cos(yaw), math.sin(yaw)
+            F = np.array([[1, 0, -(s * u + c * v) * dt], [0, 1, (c * u - s * v) * dt],
+                          [0, 0, 1]])
+            G = rotation(yaw) * dt
+            Q = np.zeros((3, 3))
+            Q[:2, :2] = G @ (np.eye(2) * self.q_uv) @ G.T
+            Q[2, 2] = self.q_r * dt * dt
+            self.ekf.x = np.array([x + (c * u - s * v) * dt, y + (s * u + c * v) * dt,
+                                   wrap_angle(yaw + self.yaw_rate * dt)])
+            self.ekf.P = F @ self.ekf.P @ F.T + Q
+        self.distance_m += math.hypot(u, v) * dt
+
+    def _predict_with_bias(self, dt: float, u: float, v: float) -> None:
+        x, y, yaw, b = self.ekf.x
         c, s = math.cos(yaw), math.sin(yaw)
-        F = np.array([[1, 0, -(s * u + c * v) * dt], [0, 1, (c * u - s * v) * dt], [0, 0, 1]])
+        phi = math.exp(-dt / self.bias_tau)
+        F = np.array([[1, 0, -(s * u + c * v) * dt, 0], [0, 1, (c * u - s * v) * dt, 0],
+                      [0, 0, 1, 0], [0, 0, 0, phi]])
         G = rotation(yaw) * dt
-        Q = np.zeros((3, 3))
+        Q = np.zeros((4, 4))
         Q[:2, :2] = G @ (np.eye(2) * self.q_uv) @ G.T
         Q[2, 2] = self.q_r * dt * dt
+        Q[3, 3] = self.bias_sigma**2 * (1.0 - phi * phi)
         self.ekf.x = np.array([x + (c * u - s * v) * dt, y + (s * u + c * v) * dt,
-                               wrap_angle(yaw + self.yaw_rate * dt)])
+                               wrap_angle(yaw + self.yaw_rate * dt), phi * b])
         self.ekf.P = F @ self.ekf.P @ F.T + Q
-        self.distance_m += math.hypot(u, v) * dt
 
     def on_imu(self, yaw_meas: float, yaw_rate: float) -> None:
         self.yaw_rate = yaw_rate
-        self.ekf.update(np.array([yaw_meas]), lambda _x: np.array([[0.0, 0.0, 1.0]]),
-                        lambda x: np.array([x[2]]),
+        h = self._h
+        heading = ((lambda x: np.array([x[2] + x[3]])) if self.with_bias
+                   else (lambda x: np.array([x[2]])))
+        self.ekf.update(np.array([yaw_meas]), lambda _x: h, heading,
                         residual=lambda a, b: np.array([wrap_angle(a[0] - b[0])]))
         self.ekf.x[2] = wrap_angle(self.ekf.x[2])

@@ -269,9 +269,10 @@ class LoopCloser:
                                    min(hi, key - p.min_separation + 1, j + span + 1)), old)
         if len(target) < p.min_points:
             return self._ended(row, "target points")
-        # the position from the estimate; the relative heading from the IMU, whose heading is
-        # absolute (its bias wanders by about heading_sigma between visits), where the
-        # estimate's heading random-walks with the odometry's and ICP's between loops
+        # the position from the estimate; the relative heading from dead reckoning, whose
+        # heading is the IMU's and absolute (its bias, where not estimated, wanders by about
+        # heading_sigma between visits), where the estimate's heading random-walks with the
+        # odometry's and ICP's between loops
         rel = old.between(view.pose(key))
         guess: Pose = (float(rel.x()), float(rel.y()),
                        math.remainder(view.heading(key) - view.heading(j), math.tau))
