@@ -161,12 +161,13 @@ def _json_figures(figures: dict[str, float]) -> dict[str, float | None]:
                 round(v, 4) if isinstance(v, float) else v) for k, v in figures.items()}
 
 
-def _truth_pose_at(run: RunData, stamps: np.ndarray) -> np.ndarray:
+def truth_pose_at(run: RunData, stamps: np.ndarray) -> np.ndarray:
+    """The true (x, y, yaw) at each stamp: the first truth sample at or after it."""
     idx = np.clip(np.searchsorted(run.truth.stamps_ns, stamps), 0, len(run.truth.xy) - 1)
     return np.column_stack([run.truth.xy[idx], run.truth.yaw[idx]])
 
 
-def _relative(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+def relative_pose(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     """Pose of b in a's frame."""
     c, s = np.cos(a[2]), np.sin(a[2])
     d = b[:2] - a[:2]
@@ -184,7 +185,7 @@ def slam_report(path: Path, allow_truncated: bool = False) -> SlamReport:
     if graph is None or run.estimate is None:
         raise ValueError(f"{path} has no slam/graph: not a SLAM run")
     est = run.estimate
-    truth_at_est = _truth_pose_at(run, est.stamps_ns)
+    truth_at_est = truth_pose_at(run, est.stamps_ns)
     slam_rmse = float(np.sqrt(np.mean(np.sum((est.xy - truth_at_est[:, :2]) ** 2, axis=1))))
     dr = _dead_reckoned(run)  # integrated once for both figures
     dr_rmse = dr_ate = float("nan")
@@ -193,7 +194,7 @@ def slam_report(path: Path, allow_truncated: bool = False) -> SlamReport:
         dr_rmse = float(np.sqrt(np.mean(np.sum((dr_xy - dr_truth) ** 2, axis=1))))
         dr_ate = aligned_rmse_m(dr_xy, dr_truth)
     stamps = np.array(graph.stamps_ns)
-    truth_kf = _truth_pose_at(run, stamps)
+    truth_kf = truth_pose_at(run, stamps)
     key_index = {k: i for i, k in enumerate(graph.keys)}
     worst = 0.0
     for f in graph.factors:
@@ -254,7 +255,7 @@ def loop_residual(f: Any, truth_j: np.ndarray, truth_i: np.ndarray,
     along the wall (> `free_sigma_m`) says it measures nothing there."""
     import gtsam
 
-    true = gtsam.Pose2(*_relative(truth_j, truth_i))
+    true = gtsam.Pose2(*relative_pose(truth_j, truth_i))
     err = gtsam.Pose2.Logmap(true.between(gtsam.Pose2(*f.measurement)))
     vals, vecs = np.linalg.eigh(np.reshape(f.covariance, (3, 3))[:2, :2])
     measured = vals < free_sigma_m**2
@@ -301,7 +302,7 @@ def mission_trace(path: Path, allow_truncated: bool = False,
             est.append((m["x_m"], m["y_m"], m["yaw_rad"]))
             cov.append(m["covariance"])
     s = np.array(stamps, dtype=np.int64)
-    truth = _truth_pose_at(run, s) if len(s) else np.zeros((0, 3))
+    truth = truth_pose_at(run, s) if len(s) else np.zeros((0, 3))
     along = arc_lengths(run.truth.xy)
     idx = np.clip(np.searchsorted(run.truth.stamps_ns, s), 0, max(len(along) - 1, 0))
     return MissionTrace(s, along[idx] if len(along) else np.zeros(len(s)),

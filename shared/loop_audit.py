@@ -108,7 +108,7 @@ def audit(path: Path, allow_truncated: bool = False) -> LoopAudit:
         raise RecordingError(f"{path} has no slam/graph: not a SLAM run (record an "
                              "exploration or a mission)")
     run = analysis.load_run(path, allow_truncated)
-    truth_kf = analysis._truth_pose_at(run, np.array(graph.stamps_ns))
+    truth_kf = analysis.truth_pose_at(run, np.array(graph.stamps_ns))
     truth = {k: truth_kf[n] for n, k in enumerate(graph.keys)}
     stamps = dict(zip(graph.keys, graph.stamps_ns, strict=True))
 
@@ -116,12 +116,12 @@ def audit(path: Path, allow_truncated: bool = False) -> LoopAudit:
         sl = (run.imu[:, 0] > stamp - 1e9) & (run.imu[:, 0] <= stamp)
         if not sl.any():
             return float("nan")
-        yaw = analysis._truth_pose_at(run, run.imu[sl, 0].astype(np.int64))[:, 2]
+        yaw = analysis.truth_pose_at(run, run.imu[sl, 0].astype(np.int64))[:, 2]
         return float(np.angle(np.mean(np.exp(1j * (run.imu[sl, 1] - yaw)))))
 
     def submap(keys: range, frame: int) -> np.ndarray:
         # keyframe k's points in `frame`'s frame, laid out on the true poses
-        parts = [registration.transform(scans[k], tuple(analysis._relative(truth[frame],
+        parts = [registration.transform(scans[k], tuple(analysis.relative_pose(truth[frame],
                                                                             truth[k])))
                  for k in keys if k in scans and len(scans[k])]
         return np.vstack(parts) if parts else np.zeros((0, 2))
@@ -132,7 +132,7 @@ def audit(path: Path, allow_truncated: bool = False) -> LoopAudit:
             continue
         j, i = f.keys
         err, fixed, sig = analysis.loop_residual(f, truth[j], truth[i])
-        true = gtsam.Pose2(*analysis._relative(truth[j], truth[i]))
+        true = gtsam.Pose2(*analysis.relative_pose(truth[j], truth[i]))
         cov = np.reshape(f.covariance, (3, 3))
         along = fixed.T @ err[:2]
         src = submap(range(i - slam.loop_source_keyframes, i + 1), i)
@@ -183,7 +183,7 @@ def verifications(path: Path, on_tick: Callable[[int, int], None] | None = None
         pass
     run = analysis.load_run(path)
     stamps = np.array([kf.stamp_ns for kf in rerun.service.keyframes])  # type: ignore[attr-defined]
-    truth = analysis._truth_pose_at(run, stamps) if len(stamps) else np.zeros((0, 3))
+    truth = analysis.truth_pose_at(run, stamps) if len(stamps) else np.zeros((0, 3))
     # a candidate still queued was proposed at the last keyframe: the run ended before its turn
     return [Verification(k, j, "run ended" if outcome == "queued" else outcome,
                          float(truth[k][0]), float(truth[k][1]))

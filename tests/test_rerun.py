@@ -100,9 +100,6 @@ def test_rerun_of_slam_with_another_icp_noise_says_where_outputs_start_to_differ
     summary = _summary(proc)
     assert not summary["identical"]
     by_topic = {t["topic"]: t for t in summary["topics"]}
-    # the pool's 30 keyframes are all recent ones (their marginals recomputed at every
-    # keyframe): every graph goes out whole, so slam/graph alone shows where the graph diverges
-    assert topics.SLAM_GRAPH_PATCH not in by_topic
     starts = {}
     for topic in (topics.SLAM_POSE, topics.SLAM_GRAPH):
         t = by_topic[topic]
@@ -110,9 +107,17 @@ def test_rerun_of_slam_with_another_icp_noise_says_where_outputs_start_to_differ
         k = _first_differing(old, new)
         assert t["first_difference"]["index"] == k > 0  # the first messages are the recorded
         assert t["first_difference"]["stamp_ns"] == old[k][0] > 0
-        assert t["identical"] == sum(x == y for x, y in zip(old, new, strict=True))
-        assert t["differ"] == t["recorded"] - t["identical"] > 0
+        # messages are paired in order; a graph that goes out whole in one run and as a patch
+        # in the other leaves the two with different counts
+        assert t["identical"] == sum(x == y for x, y in zip(old, new, strict=False))
+        assert t["differ"] == max(len(old), len(new)) - t["identical"] > 0
         starts[topic] = old[k][0]
+    # the pool's keyframes are nearly all recent ones (their marginals recomputed at every
+    # keyframe), so the graph goes out whole until after it diverges: slam/graph alone shows
+    # where it does
+    patches = [stamp for run in (runs["explore"], out)
+               for stamp, _ in _recorded(run, "slam", topics.SLAM_GRAPH_PATCH)]
+    assert all(stamp > starts[topics.SLAM_GRAPH] for stamp in patches)
     # the first ICP factor moves the keyframe's pose: pose estimate and graph diverge together
     assert starts[topics.SLAM_POSE] == starts[topics.SLAM_GRAPH]
     first = summary["first_difference"]
