@@ -25,9 +25,9 @@ def loops(
                                       "an exploration)")] = False,
 ) -> None:
     """Audit the accepted loop closures of a SLAM recording against its truth: each loop's
-    error along what it measures (m and its own sigmas), its heading error, the IMU's relative
-    heading error it was pulled toward, and the same match redone on true poses (the sonar's
-    own floor)."""
+    error along what it measures (m and its own sigmas), its heading error, dead reckoning's
+    relative heading error it was pulled toward, and the same match redone on true poses (the
+    sonar's own floor)."""
     from vmnav.shared.loop_audit import audit
 
     with console.status(f"auditing the loops of {file} (re-matching each on true poses)"):
@@ -55,13 +55,13 @@ def loops(
         f"{s['range_median_m']:.1f} m away (median)", highlight=False)
     rows = sorted(result.rows, key=lambda r: -r.error_m)
     table = Table(box=box.SIMPLE_HEAD, pad_edge=False)
-    for head in ("old", "new", "dims", "error m", "z", "heading deg", "z", "IMU deg",
+    for head in ("old", "new", "dims", "error m", "z", "heading deg", "z", "DR deg",
                  "floor m", "floor deg", "range m"):
         table.add_column(head, justify="right")
     for r in rows[:top] if top else rows:
         table.add_row(str(r.old_key), str(r.new_key), str(r.dims), f"{r.error_m:.2f}",
                       f"{r.error_z:.1f}", f"{r.heading_error_deg:+.2f}", f"{r.heading_z:+.1f}",
-                      f"{r.imu_heading_error_deg:+.2f}", f"{r.floor_error_m:.2f}",
+                      f"{r.prior_heading_error_deg:+.2f}", f"{r.floor_error_m:.2f}",
                       f"{r.floor_heading_error_deg:+.2f}", f"{r.range_m:.1f}")
     out.print(table)
     if checks is not None:

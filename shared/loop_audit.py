@@ -5,9 +5,11 @@ For each loop factor of the final graph:
 * its error along the directions it measures (a straight wall's match measures the offset
   across it, not along it: `analysis.loop_error_m`), in metres and in its own sigmas (z);
 * its heading error, in degrees and in its own sigma;
-* the IMU's relative heading between the two keyframes against the truth: the prior the loop
-  ICP starts from and is pulled toward (`services/slam/loops.py`), mean over the second before
-  each keyframe;
+* dead reckoning's relative heading between the two keyframes against the truth: the prior the
+  loop ICP starts from and is pulled toward (`services/slam/loops.py`). It comes from replaying
+  the recorded DVL and IMU through SLAM's own filter (`services/slam/ekf.py`, with the recorded
+  config, from the true start pose as SLAM's starts); a keyframe older than the recording (a
+  prior's, in a mission) takes its graph heading, as SLAM does;
 * the sonar's share: the same match made again with both submaps laid out on the TRUE poses, ICP
   (no heading prior) started from the loop's own measurement. Where it comes back to the truth,
   the points fix what the loop got wrong, and the error was the estimate's (the heading prior,
@@ -15,8 +17,8 @@ For each loop factor of the final graph:
   themselves leave it free (a match of structure seen from far off fixes its heading weakly,
   and a heading error turns into an offset at that range).
 
-It reads only the recording (truth, IMU, slam/scan, the last slam/graph) and the loop parameters of
-the config recorded in it.
+It reads only the recording (truth, DVL, IMU, slam/scan, the last slam/graph) and the config
+recorded in it.
 
 `verifications` answers the other question, why a revisit closed no loop: it re-runs SLAM on the
 recording (`shared/offline.py`, the same outputs as the recorded run's) and returns how the
@@ -35,8 +37,43 @@ from pathlib import Path
 import numpy as np
 
 from vmnav.shared import analysis, graph_feed, topics
+from vmnav.shared.config import VmnavConfig
 from vmnav.shared.errors import RecordingError
 from vmnav.shared.recording import iter_envelopes
+
+
+def dead_reckoned_headings(run: analysis.RunData, cfg: VmnavConfig,
+                            stamps: np.ndarray) -> dict[int, float]:
+    """SLAM's dead-reckoned heading at each of `stamps` inside the recording: its filter, built
+    as `services/slam/service.py` builds it, fed the recorded DVL and IMU in the order SLAM's
+    inbox gives them (stamp, then topic: a DVL sample first on a tie), read after the last
+    sample at or before each stamp (a keyframe's sonar image comes after both on a tie)."""
+    from vmnav.services.slam.ekf import DeadReckoning
+
+    if not len(run.truth.stamps_ns) or not len(run.dvl):
+        return {}
+    imu, sensors = cfg.sim.imu, cfg.sim
+    bias = (imu.heading_bias_sigma_rad, imu.heading_bias_tau_s) if cfg.slam.dead_reckoning_bias \
+        else (0.0, math.inf)
+    start = (*map(float, run.truth.xy[0]), float(run.truth.yaw[0]))
+    dr = DeadReckoning(start, cfg.slam.prior_sigmas, sensors.dvl.sigma_mps, imu.sigma_yaw_rad,
+                       imu.sigma_yaw_rate_radps, *bias)
+    events = sorted([(int(t), 0, k) for k, t in enumerate(run.dvl[:, 0])]
+                    + [(int(t), 1, k) for k, t in enumerate(run.imu[:, 0])])
+    wanted = sorted(int(t) for t in stamps if t >= events[0][0])
+    out: dict[int, float] = {}
+    w = 0
+    for stamp, kind, k in events:
+        while w < len(wanted) and wanted[w] < stamp:
+            out[wanted[w]] = float(dr.pose[2])
+            w += 1
+        if kind == 0:
+            dr.on_dvl(stamp, float(run.dvl[k, 1]), float(run.dvl[k, 2]))
+        else:
+            dr.on_imu(float(run.imu[k, 1]), float(run.imu[k, 2]))
+    for t in wanted[w:]:
+        out[t] = float(dr.pose[2])
+    return out
 
 
 @dataclass(frozen=True)
@@ -48,7 +85,7 @@ class LoopRow:
     error_z: float  # the same in the factor's sigmas (norm over the directions)
     heading_error_deg: float
     heading_z: float
-    imu_heading_error_deg: float  # the IMU's relative heading against the truth
+    prior_heading_error_deg: float  # dead reckoning's relative heading against the truth
     floor_error_m: float  # the match on true poses from the loop's answer: along its directions
     floor_heading_error_deg: float
     range_m: float  # from the new keyframe to its matched points' centroid
@@ -112,12 +149,13 @@ def audit(path: Path, allow_truncated: bool = False) -> LoopAudit:
     truth = {k: truth_kf[n] for n, k in enumerate(graph.keys)}
     stamps = dict(zip(graph.keys, graph.stamps_ns, strict=True))
 
-    def imu_error(stamp: int) -> float:
-        sl = (run.imu[:, 0] > stamp - 1e9) & (run.imu[:, 0] <= stamp)
-        if not sl.any():
-            return float("nan")
-        yaw = analysis.truth_pose_at(run, run.imu[sl, 0].astype(np.int64))[:, 2]
-        return float(np.angle(np.mean(np.exp(1j * (run.imu[sl, 1] - yaw)))))
+    dr_yaw = dead_reckoned_headings(run, cfg, np.array(graph.stamps_ns))
+    graph_yaw = dict(zip(graph.keys, (p[2] for p in graph.poses), strict=True))
+
+    def heading_error(key: int) -> float:
+        # SLAM's heading for a keyframe: dead reckoning's, or a prior keyframe's smoothed one
+        yaw = dr_yaw.get(stamps[key], graph_yaw[key])
+        return math.remainder(yaw - truth[key][2], math.tau)
 
     def submap(keys: range, frame: int) -> np.ndarray:
         # keyframe k's points in `frame`'s frame, laid out on the true poses
@@ -151,8 +189,8 @@ def audit(path: Path, allow_truncated: bool = False) -> LoopAudit:
             error_m=float(np.linalg.norm(along)), error_z=float(np.linalg.norm(along / sig)),
             heading_error_deg=math.degrees(err[2]),
             heading_z=float(err[2] / math.sqrt(cov[2, 2])),
-            imu_heading_error_deg=math.degrees(math.remainder(
-                imu_error(stamps[i]) - imu_error(stamps[j]), math.tau)),
+            prior_heading_error_deg=math.degrees(math.remainder(
+                heading_error(i) - heading_error(j), math.tau)),
             floor_error_m=floor_m, floor_heading_error_deg=floor_deg, range_m=rng))
     return LoopAudit(rows)
 

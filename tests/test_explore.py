@@ -264,7 +264,21 @@ def test_loop_audit_measures_each_accepted_loop_against_the_truth(laps_run):
     for r in result.rows:
         assert r.dims in (1, 2) and r.error_z >= 0 and r.range_m > 0
         # on true poses the points bring a loop no farther from the truth than a metre here
-        assert r.floor_error_m < 1.0 and abs(r.imu_heading_error_deg) < 10
+        assert r.floor_error_m < 1.0 and abs(r.prior_heading_error_deg) < 10
+    # the heading prior it reports is SLAM's own dead reckoning, replayed on the recorded DVL
+    # and IMU: it reproduces the heading of every odometry factor
+    from vmnav.shared import analysis, loop_audit
+
+    stamps = dict(zip(graph.keys, graph.stamps_ns, strict=True))
+    dr = loop_audit.dead_reckoned_headings(analysis.load_run(path),
+                                            analysis.recorded_config(path),
+                                            np.array(graph.stamps_ns))
+    odometry = [f for f in graph.factors if f.kind == "odometry"]
+    assert len(odometry) == len(graph.keys) - 1
+    for f in odometry:
+        j, i = f.keys
+        assert math.remainder(dr[stamps[i]] - dr[stamps[j]] - f.measurement[2],
+                              math.tau) == pytest.approx(0.0, abs=1e-9)
     proc = run_cli("loops", str(path), "--json", check=True)
     data = json.loads(proc.stdout)
     assert data["summary"]["loops"] == len(loops) == len(data["loops"])
