@@ -136,9 +136,16 @@ def run(
                         f"prior {row['env']} seed {row['seed']}: {row['state']} after "
                         f"{row['sim_time_s']:.0f} s simulated, {row['keyframes']} keyframes, "
                         f"{row['loops_accepted']} loops, SLAM RMSE {row['slam_rmse_m']:.2f} m "
-                        f"({row['wall_s']:.0f} s wall on {row['worker_host']})")
+                        f"({row['wall_s']:.0f} s wall on {row['worker_host']})",
+                        soft_wrap=not bar.console.is_terminal)
                 if kind == "trial" and row is not None and row["state"] == "error":
                     bar.console.print(f"[red]{row['key']}[/]: {row['reason']}")
+                elif kind == "trial" and row is not None and not bar.console.is_terminal:
+                    # no live bar in a log file: a line per trial, so that a background
+                    # run's log says how far it is
+                    bar.console.print(_trial_line(row, counts.done, todo,
+                                                  time.perf_counter() - t0),
+                                      soft_wrap=True, markup=False, highlight=False)
                 bar.update(task, completed=counts.done,
                            counts=f"{counts.done - counts.failed} reached, "
                            f"{counts.failed} failed ({counts.errors} errors)")
@@ -162,6 +169,15 @@ def run(
                       "failed": counts.failed, "errors": counts.errors,
                       "skipped": counts.skipped, "workers": n_workers,
                       "wall_s": round(wall, 2), "trials_per_hour": round(rate, 1)}))
+
+
+def _trial_line(row: dict, done: int, todo: int, wall_s: float) -> str:  # type: ignore[type-arg]
+    """One finished trial for a log: where the run is, what the trial gave, the time left."""
+    eta = wall_s / done * (todo - done) if done else float("nan")
+    what = (f"reached, {row['distance_m']:.0f} m, mean U {row['uncertainty_mean']:.3f} m"
+            if row["reached"] else f"{row['state']}: {row.get('reason') or 'no reason given'}")
+    return (f"trial {done}/{todo} {row['key']}: {what} ({row.get('wall_s', 0.0):.0f} s wall; "
+            f"{wall_s / 60:.0f} min elapsed, about {eta / 60:.0f} min left)")
 
 
 @experiment_app.command("report")

@@ -61,6 +61,10 @@ def test_experiment_writes_one_row_per_trial_and_grows_reusing_its_prior(experim
     assert (second["run"], second["skipped"]) == (2, 2)
     assert "prior pool seed 0" in first["stderr"] and "prior pool" not in second["stderr"]
     assert first["prior_mtime"] == second["prior_mtime"]
+    # not a terminal: a line per finished trial says how far the run is
+    lines = [ln for ln in first["stderr"].splitlines() if ln.startswith("trial ")]
+    assert [ln.split()[1] for ln in lines] == ["1/2", "2/2"]
+    assert all("reached, " in ln and "min left" in ln for ln in lines)
     trials = read_trials(out)
     assert sorted(trials.key) == ["pool-g2-sd-p0-s0", "pool-g2-sd-p0-s1", "pool-g2-vm-p0-s0",
                                   "pool-g2-vm-p0-s1"]
