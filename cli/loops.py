@@ -40,8 +40,14 @@ def loops(
         print_json(data)
         return
     s = result.summary()
+    if result.prior is not None:
+        left = (f"; {result.unaudited} to the prior's keyframes are left out: {result.prior} "
+                "is not at hand or holds no truth" if result.unaudited else "")
+        out.print(f"{file} is a mission on {result.prior}: its {result.prior_loops} loops of "
+                  f"the prior itself are not audited here (`vmnav loops` on the exploration "
+                  f"does){left}", highlight=False)
     if not s["loops"]:
-        out.print(f"{file}: no accepted loop closure")
+        out.print(f"{file}: no accepted loop closure to audit")
         return
     out.print(
         f"{file}: {s['loops']} loops ({s['one_direction']} measure one direction only), "

@@ -8,8 +8,8 @@ For each loop factor of the final graph:
 * dead reckoning's relative heading between the two keyframes against the truth: the prior the
   loop ICP starts from and is pulled toward (`services/slam/loops.py`). It comes from replaying
   the recorded DVL and IMU through SLAM's own filter (`services/slam/ekf.py`, with the recorded
-  config, from the true start pose as SLAM's starts); a keyframe older than the recording (a
-  prior's, in a mission) takes its graph heading, as SLAM does;
+  config, from the true start pose as SLAM's starts). In a mission, a keyframe of the prior
+  takes its heading in the final graph (SLAM takes the prior's smoothed heading);
 * the sonar's share: the same match made again with both submaps laid out on the TRUE poses, ICP
   (no heading prior) started from the loop's own measurement. Where it comes back to the truth,
   the points fix what the loop got wrong, and the error was the estimate's (the heading prior,
@@ -18,7 +18,10 @@ For each loop factor of the final graph:
   and a heading error turns into an offset at that range).
 
 It reads only the recording (truth, DVL, IMU, slam/scan, the last slam/graph) and the config
-recorded in it.
+recorded in it. A mission's recording also holds the prior's keyframes, stamped on the
+exploration's clock: the prior's own loops are left to the exploration's audit, and a loop to a
+prior keyframe takes that keyframe's truth (and scans) from the prior's recording
+(`mission.prior`), or is counted as left out when that recording is not at hand or has no truth.
 
 `verifications` answers the other question, why a revisit closed no loop: it re-runs SLAM on the
 recording (`shared/offline.py`, the same outputs as the recorded run's) and returns how the
@@ -52,15 +55,10 @@ def dead_reckoned_headings(run: analysis.RunData, cfg: VmnavConfig,
 
     if not len(run.truth.stamps_ns) or not len(run.dvl):
         return {}
-    imu, sensors = cfg.sim.imu, cfg.sim
-    bias = (imu.heading_bias_sigma_rad, imu.heading_bias_tau_s) if cfg.slam.dead_reckoning_bias \
-        else (0.0, math.inf)
-    start = (*map(float, run.truth.xy[0]), float(run.truth.yaw[0]))
-    dr = DeadReckoning(start, cfg.slam.prior_sigmas, sensors.dvl.sigma_mps, imu.sigma_yaw_rad,
-                       imu.sigma_yaw_rate_radps, *bias)
+    dr = DeadReckoning.from_config((*map(float, run.truth.xy[0]), float(run.truth.yaw[0])), cfg)
     events = sorted([(int(t), 0, k) for k, t in enumerate(run.dvl[:, 0])]
                     + [(int(t), 1, k) for k, t in enumerate(run.imu[:, 0])])
-    wanted = sorted(int(t) for t in stamps if t >= events[0][0])
+    wanted = sorted(int(t) for t in stamps)  # any before the first sample: the start's
     out: dict[int, float] = {}
     w = 0
     for stamp, kind, k in events:
@@ -94,6 +92,11 @@ class LoopRow:
 @dataclass(frozen=True)
 class LoopAudit:
     rows: list[LoopRow]
+    # a mission's recording: loops of the prior itself (audit them on the exploration), and
+    # loops to prior keyframes left out because the prior's truth was not to be had
+    prior_loops: int = 0
+    unaudited: int = 0
+    prior: str | None = None
 
     def summary(self) -> dict[str, float | int]:
         if not self.rows:
@@ -118,6 +121,8 @@ class LoopAudit:
 
     def to_json(self) -> dict:
         return {"summary": analysis._json_figures(self.summary()),
+                "prior": self.prior, "prior_loops": self.prior_loops,
+                "unaudited": self.unaudited,
                 "loops": [analysis._json_figures(asdict(r)) for r in self.rows]}
 
 
@@ -145,16 +150,28 @@ def audit(path: Path, allow_truncated: bool = False) -> LoopAudit:
         raise RecordingError(f"{path} has no slam/graph: not a SLAM run (record an "
                              "exploration or a mission)")
     run = analysis.load_run(path, allow_truncated)
-    truth_kf = analysis.truth_pose_at(run, np.array(graph.stamps_ns))
-    truth = {k: truth_kf[n] for n, k in enumerate(graph.keys)}
     stamps = dict(zip(graph.keys, graph.stamps_ns, strict=True))
+    # this run's keyframes start at the last one no odometry factor leads into (a mission's
+    # first is tied to the launch pose; the prior's come before it, on the exploration's clock)
+    joined = {f.keys[1] for f in graph.factors if f.kind == "odometry"}
+    first_own = max((k for k in graph.keys if k not in joined), default=0)
 
-    dr_yaw = dead_reckoned_headings(run, cfg, np.array(graph.stamps_ns))
+    def truth_of(keys: list[int], of: analysis.RunData) -> dict[int, np.ndarray]:
+        poses = analysis.truth_pose_at(of, np.array([stamps[k] for k in keys], dtype=np.int64))
+        return dict(zip(keys, poses, strict=True))
+
+    truth = truth_of([k for k in graph.keys if k >= first_own], run)
+    prior = _prior_recording(cfg) if first_own > 0 else None
+    if prior is not None:
+        truth.update(truth_of([k for k in graph.keys if k < first_own], prior[0]))
+        scans = {**prior[1], **scans}
+    dr_yaw = dead_reckoned_headings(run, cfg, np.array(
+        [t for k, t in stamps.items() if k >= first_own]))
     graph_yaw = dict(zip(graph.keys, (p[2] for p in graph.poses), strict=True))
 
     def heading_error(key: int) -> float:
         # SLAM's heading for a keyframe: dead reckoning's, or a prior keyframe's smoothed one
-        yaw = dr_yaw.get(stamps[key], graph_yaw[key])
+        yaw = dr_yaw[stamps[key]] if key >= first_own else graph_yaw[key]
         return math.remainder(yaw - truth[key][2], math.tau)
 
     def submap(keys: range, frame: int) -> np.ndarray:
@@ -165,10 +182,17 @@ def audit(path: Path, allow_truncated: bool = False) -> LoopAudit:
         return np.vstack(parts) if parts else np.zeros((0, 2))
 
     rows = []
+    prior_loops = unaudited = 0
     for f in graph.factors:
         if f.kind != "loop":
             continue
         j, i = f.keys
+        if i < first_own:
+            prior_loops += 1
+            continue
+        if j not in truth:
+            unaudited += 1
+            continue
         err, fixed, sig = analysis.loop_residual(f, truth[j], truth[i])
         true = gtsam.Pose2(*analysis.relative_pose(truth[j], truth[i]))
         cov = np.reshape(f.covariance, (3, 3))
@@ -192,7 +216,25 @@ def audit(path: Path, allow_truncated: bool = False) -> LoopAudit:
             prior_heading_error_deg=math.degrees(math.remainder(
                 heading_error(i) - heading_error(j), math.tau)),
             floor_error_m=floor_m, floor_heading_error_deg=floor_deg, range_m=rng))
-    return LoopAudit(rows)
+    return LoopAudit(rows, prior_loops, unaudited,
+                     cfg.mission.prior if first_own > 0 else None)
+
+
+def _prior_recording(cfg: VmnavConfig) -> tuple[analysis.RunData, dict[int, np.ndarray]] | None:
+    """A mission's prior exploration, when its recording is at hand and holds the truth: its run
+    and keyframe scans. None otherwise (a slim prior, as `vmnav experiment` keeps, has none)."""
+    path = Path(cfg.mission.prior) if cfg.mission.prior else None
+    if path is None or not path.is_file():
+        return None
+    run = analysis.load_run(path, allow_truncated=True)
+    if not len(run.truth.stamps_ns):
+        return None
+    scans = {}
+    for env in iter_envelopes(path, allow_truncated=True):
+        if env.topic == topics.SLAM_SCAN:
+            msg = env.decode()
+            scans[msg.key] = np.asarray(msg.points_xy, dtype=float)
+    return run, scans
 
 
 @dataclass(frozen=True)

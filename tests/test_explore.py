@@ -314,3 +314,38 @@ def test_loops_why_reruns_slam_and_says_how_every_candidate_ended(laps_run):
     data = json.loads(run_cli("loops", str(path), "--why", "--json", check=True).stdout)
     assert sum(data["verifications"]["outcomes"].values()) == len(rows)
     assert data["verifications"]["outcomes"].get("verified", 0) >= len(loops)
+
+
+def test_loop_audit_of_a_mission_audits_its_own_loops_against_the_priors_truth(laps_run,
+                                                                              tmp_path):
+    # a mission on the laps exploration: its graph holds the prior's keyframes (on the
+    # exploration's clock) and its own; the audit leaves the prior's own loops to the
+    # exploration's audit and takes the prior's keyframes' truth from the prior's recording
+    from vmnav.shared.loop_audit import audit
+
+    prior = tmp_path / "prior.mcap"
+    prior.write_bytes(laps_run[0].read_bytes())
+    path = tmp_path / "mission.mcap"
+    cfg = load_config(run={"max_sim_time_s": 120.0},
+                      mission={"world": LAPS, "route": "planner", "goal": 1,
+                               "prior": str(prior)})
+    launch("mission", graph("mission"), cfg, "inproc", path)
+    explored, _ = graph_feed.last(iter_envelopes(laps_run[0]))
+    graph_, _ = graph_feed.last(iter_envelopes(path))
+    first_own = len(explored.keys)
+    prior_loops = [f for f in graph_.factors if f.kind == "loop" and f.keys[1] < first_own]
+    own_loops = [tuple(f.keys) for f in graph_.factors
+                 if f.kind == "loop" and f.keys[1] >= first_own]
+    assert len(prior_loops) == sum(f.kind == "loop" for f in explored.factors) > 0
+    assert own_loops, "the mission drives the exploration's first leg again: it closes loops"
+    result = audit(path)
+    assert (result.prior_loops, result.unaudited) == (len(prior_loops), 0)
+    assert [(r.old_key, r.new_key) for r in result.rows] == own_loops
+    for r in result.rows:  # against the right truth, a loop to the prior is right
+        assert r.error_m < 1.0 and abs(r.heading_error_deg) < 3 and r.floor_error_m < 1.0
+    prior.unlink()  # without the prior's recording, the loops to its keyframes are left out
+    result = audit(path)
+    to_prior = sum(j < first_own for j, _ in own_loops)
+    assert result.unaudited == to_prior and len(result.rows) == len(own_loops) - to_prior
+    table = run_cli("loops", str(path), check=True).stdout
+    assert "not audited here" in table and "left out" in table

@@ -28,6 +28,7 @@ import math
 import numpy as np
 from filterpy.kalman import ExtendedKalmanFilter
 
+from vmnav.shared.config import VmnavConfig
 from vmnav.shared.geometry import rotation, wrap_angle
 
 
@@ -48,6 +49,17 @@ class DeadReckoning:
         self.yaw_rate = 0.0
         self.last_ns: int | None = None
         self.distance_m = 0.0
+
+    @classmethod
+    def from_config(cls, start: tuple[float, float, float], config: VmnavConfig
+                    ) -> DeadReckoning:
+        """SLAM's filter: the start pose with `slam.prior_sigmas`, the sensors' noise from
+        `sim.dvl` and `sim.imu`, and the AHRS bias as a state when `slam.dead_reckoning_bias`."""
+        slam, dvl, imu = config.slam, config.sim.dvl, config.sim.imu
+        bias = ((imu.heading_bias_sigma_rad, imu.heading_bias_tau_s) if slam.dead_reckoning_bias
+                else (0.0, math.inf))
+        return cls(start, slam.prior_sigmas, dvl.sigma_mps, imu.sigma_yaw_rad,
+                   imu.sigma_yaw_rate_radps, *bias)
 
     @property
     def pose(self) -> np.ndarray:

@@ -3,8 +3,6 @@ over the operating area of the mission's world."""
 
 from __future__ import annotations
 
-import math
-
 from vmnav.services.slam.core import Slam
 from vmnav.services.slam.ekf import DeadReckoning
 from vmnav.services.slam.loops import LoopCloser, LoopParams
@@ -15,14 +13,10 @@ from vmnav.shared.world import load_world
 
 
 def make(name: str, ctx: RunContext) -> Slam:
-    cfg, sensors = ctx.config.slam, ctx.config.sim
+    cfg = ctx.config.slam
     world = load_world(ctx.config.mission.world)  # the launch point and the operating area
     start = (world.start.x_m, world.start.y_m, world.start.yaw_rad)
-    imu = sensors.imu
-    bias = (imu.heading_bias_sigma_rad, imu.heading_bias_tau_s) if cfg.dead_reckoning_bias \
-        else (0.0, math.inf)
-    dr = DeadReckoning(start, cfg.prior_sigmas, sensors.dvl.sigma_mps, imu.sigma_yaw_rad,
-                       imu.sigma_yaw_rate_radps, *bias)
+    dr = DeadReckoning.from_config(start, ctx.config)
     m = cfg.occupancy_margin_m
     x0, y0, x1, y1 = world.bounds_m
     occupancy = DeformableOccupancy((x0 - m, y0 - m, x1 + m, y1 + m), cfg.occupancy_resolution_m,
