@@ -42,6 +42,7 @@ import numpy as np
 from vmnav.shared import analysis, graph_feed, topics
 from vmnav.shared.config import VmnavConfig
 from vmnav.shared.errors import RecordingError
+from vmnav.shared.prior import load_prior
 from vmnav.shared.recording import iter_envelopes
 
 
@@ -229,12 +230,11 @@ def _prior_recording(cfg: VmnavConfig) -> tuple[analysis.RunData, dict[int, np.n
     run = analysis.load_run(path, allow_truncated=True)
     if not len(run.truth.stamps_ns):
         return None
-    scans = {}
-    for env in iter_envelopes(path, allow_truncated=True):
-        if env.topic == topics.SLAM_SCAN:
-            msg = env.decode()
-            scans[msg.key] = np.asarray(msg.points_xy, dtype=float)
-    return run, scans
+    try:  # the mission read this prior, so this is its compact copy, read in well under a second
+        scans = load_prior(path).scans
+    except RecordingError:
+        return None
+    return run, {k: np.asarray(s.points_xy, dtype=float) for k, s in scans.items()}
 
 
 @dataclass(frozen=True)
