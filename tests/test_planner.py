@@ -427,3 +427,31 @@ def test_a_narrow_passage_is_still_taken_at_a_lower_clearance():
     assert path.kind == "sd" and p.clearance.clearance_m == 5.5
     pts = polyline_samples(np.array(whole), 0.5)
     assert ClearanceMap(walls, 85, 5.0, (0, 0, 100, 60)).free(pts[1:]).all()
+
+
+def test_compiled_terms_are_the_numpy_reference_bit_for_bit():
+    # terms_of runs in compiled code; CostMap.crossed is the numpy reference it must equal:
+    # the same cells, the same count and the same sums to the last bit, on maps of any origin
+    # and cell size, paths of one vertex, repeated vertices and samples on cell edges
+    rng = np.random.default_rng(12)
+    for _trial in range(120):
+        logdet = rng.uniform(-8, 5, size=(int(rng.integers(5, 60)), int(rng.integers(5, 60))))
+        s = np.exp(logdet / 2.0)
+        res = float(rng.choice([0.5, 1.0, 2.0, 2.5]))
+        origin = (float(rng.uniform(-30, 30)), float(rng.uniform(-30, 30)))
+        cm = CostMap(VirtualMap(0, origin, res, s, np.zeros_like(s), s.copy()))
+        paths = [np.cumsum(rng.uniform(-15, 15, size=(rng.integers(1, 14), 2)), axis=0)
+                 + rng.uniform(-20, 80, 2) for _ in range(int(rng.integers(1, 9)))]
+        paths += [np.array([[5.0, 5.0], [5.0, 5.0], [9.0, 9.0]]),
+                  np.array(origin) + np.array([[0.0, 0.0], [10 * res, 0.0], [10 * res, 6 * res]])]
+        step = float(rng.choice([0.25, 0.5, 0.7, 1.0]))
+        for relative in (False, True):
+            pid, cells, lengths = cm.crossed(paths, step)
+            cost = cm.logdet[cells] - cm.logdet_min if relative else cm.logdet[cells]
+            sums = np.bincount(pid, weights=cost, minlength=len(paths))
+            counts = np.bincount(pid, minlength=len(paths))
+            got = cm.terms_of(paths, step, relative)
+            assert [t.uncertainty for t in got] == sums.tolist()
+            assert [t.cells for t in got] == counts.tolist()
+            assert [t.length_m for t in got] == lengths.tolist()
+    assert cm.terms_of([], 0.5) == [] and not cm._mark.any()

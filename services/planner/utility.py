@@ -4,7 +4,9 @@
 
 A path crosses a cell when one of its samples (every `step_m` of arc length, and its vertices)
 falls in it; each cell counts once per path. Cells outside the virtual map are not counted.
-All candidates of a replan are sampled and looked up in one vectorised pass (`terms_of`).
+All candidates of a replan are sampled and looked up in one pass (`terms_of`): the vertices in
+numpy, the samples in compiled code (`_terms_kernel`), with the same arithmetic as the numpy
+reference (`CostMap.crossed`), so both give the same cells and the same sums, bit for bit.
 
 `vm-rel` counts each crossed cell relative to the best observed cell of the map, L_min:
 
@@ -17,9 +19,11 @@ value, so L_min over all cells is L_min over the observed ones.
 
 from __future__ import annotations
 
+import math
 from collections.abc import Sequence
 from dataclasses import dataclass
 
+import numba
 import numpy as np
 
 from vmnav.shared.messages import VirtualMap
@@ -56,24 +60,34 @@ def samples_with_headings(paths: Sequence[np.ndarray], step_m: float
     return x, y, pid, total, heading
 
 
-def _samples(paths: Sequence[np.ndarray], step_m: float, headings: bool
-             ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray | None]:
+def _vertices(paths: Sequence[np.ndarray]) -> tuple[np.ndarray, ...]:
+    """The paths' vertices concatenated, and what sampling them needs: (x, y, each vertex's
+    arc length within its path, each segment's length (0 between two paths), each path's first
+    vertex, vertex count, length, and the offset that keeps the paths apart in one sorted array
+    of arc lengths)."""
     verts = [np.asarray(p, dtype=float).reshape(-1, 2) for p in paths]
-    counts = np.array([len(v) for v in verts])
+    counts = np.array([len(v) for v in verts], dtype=np.int64)
     V = np.concatenate(verts) if verts else np.zeros((0, 2))
     vx, vy = V[:, 0].copy(), V[:, 1].copy()
     pid_v = np.repeat(np.arange(len(verts)), counts)
     seg = np.hypot(np.diff(vx), np.diff(vy))
     seg[pid_v[1:] != pid_v[:-1]] = 0.0  # no segment between two paths
     cum = np.concatenate([[0.0], np.cumsum(seg)])
-    first = np.concatenate([[0], np.cumsum(counts)[:-1]])
+    first = np.concatenate([[0], np.cumsum(counts)[:-1]]).astype(np.int64)
     cum -= np.repeat(cum[first], counts)  # arc length within each path
     total = cum[first + counts - 1]
+    offset = np.cumsum(total + 1.0) - (total + 1.0)
+    return vx, vy, cum, seg, first, counts, total, offset
+
+
+def _samples(paths: Sequence[np.ndarray], step_m: float, headings: bool
+             ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray | None]:
+    vx, vy, cum, seg, first, counts, total, offset = _vertices(paths)
+    pid_v = np.repeat(np.arange(len(counts)), counts)
     n = np.ceil(total / step_m).astype(np.int64)
-    pid_s = np.repeat(np.arange(len(verts)), n)
+    pid_s = np.repeat(np.arange(len(counts)), n)
     s = (np.arange(n.sum()) - np.repeat(np.cumsum(n) - n, n)) * step_m
     # the segment of each sample: its path's last vertex at or before it, never the last vertex
-    offset = np.cumsum(total + 1.0) - (total + 1.0)
     j = np.searchsorted(cum + np.repeat(offset, counts), s + offset[pid_s], side="right") - 1
     lo = first[pid_s]
     hi = lo + counts[pid_s] - 1
@@ -115,6 +129,59 @@ def grid_cells(x: np.ndarray, y: np.ndarray, origin: np.ndarray, res: float,
     return inside, row[inside] * cols + col[inside]
 
 
+@numba.njit(cache=True, nogil=True)
+def _terms_kernel(vx: np.ndarray, vy: np.ndarray, cum: np.ndarray, first: np.ndarray,
+                  counts: np.ndarray, n: np.ndarray, offset: np.ndarray, step: float,
+                  ox: float, oy: float, res: float, rows: int, cols: int, logdet: np.ndarray,
+                  lmin: float, relative: bool, mark: np.ndarray
+                  ) -> tuple[np.ndarray, np.ndarray]:
+    """Per path: the sum of the cost of the cells it crosses, and how many. The samples are
+    `_samples`' (its arithmetic, step for step), the cells `grid_cells`', each once per path,
+    summed in ascending cell order as `CostMap.crossed` and np.bincount sum them. `mark` is a
+    zeroed int8 scratch grid, left zeroed."""
+    m = len(counts)
+    sums = np.zeros(m)
+    ncells = np.zeros(m, np.int64)
+    for k in range(m):
+        lo, hi = first[k], first[k] + counts[k] - 1
+        cells = np.empty(n[k] + counts[k], np.int64)
+        found = 0
+        j = lo
+        off = offset[k]
+        for i in range(n[k] + counts[k]):
+            if i < n[k]:
+                s = i * step
+                # the last vertex at or before s (np.searchsorted's 'right' side, less one)
+                while j + 1 <= hi and cum[j + 1] + off <= s + off:
+                    j += 1
+                jc = min(j, max(hi - 1, lo))
+                nxt = min(jc + 1, hi)
+                c0 = cum[jc]
+                dc = cum[nxt] - c0
+                f = (s - c0) / dc if dc > 0 else 0.0
+                x = vx[jc] + f * (vx[nxt] - vx[jc])
+                y = vy[jc] + f * (vy[nxt] - vy[jc])
+            else:
+                x, y = vx[lo + i - n[k]], vy[lo + i - n[k]]
+            col = int(math.floor((x - ox) / res))
+            row = int(math.floor((y - oy) / res))
+            if row < 0 or row >= rows or col < 0 or col >= cols:
+                continue
+            cell = row * cols + col
+            if mark[cell] == 0:
+                mark[cell] = 1
+                cells[found] = cell
+                found += 1
+        crossed = np.sort(cells[:found])
+        total = 0.0
+        for c in crossed:
+            mark[c] = 0
+            total += logdet[c] - lmin if relative else logdet[c]
+        sums[k] = total
+        ncells[k] = found
+    return sums, ncells
+
+
 class CostMap:
     """The virtual map's log det per cell, flattened once for fast lookups."""
 
@@ -124,6 +191,7 @@ class CostMap:
         self.shape = np.shape(vmap.cov_xx)
         self.logdet = np.asarray(vmap.logdet, dtype=float).reshape(-1)
         self.logdet_min = float(self.logdet.min()) if self.logdet.size else 0.0
+        self._mark: np.ndarray | None = None  # terms_of's scratch: a zeroed flag per cell
 
     def crossed(self, paths: Sequence[np.ndarray], step_m: float
                 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -141,13 +209,21 @@ class CostMap:
 
     def terms_of(self, paths: Sequence[np.ndarray], step_m: float,
                  relative: bool = False) -> list[Terms]:
-        """The terms of every path; `relative`: each cell's log det minus the map's L_min."""
-        pid, cells, lengths = self.crossed(paths, step_m)
-        cost = self.logdet[cells] - self.logdet_min if relative else self.logdet[cells]
-        sums = np.bincount(pid, weights=cost, minlength=len(paths))
-        counts = np.bincount(pid, minlength=len(paths))
+        """The terms of every path; `relative`: each cell's log det minus the map's L_min.
+        The cells are `crossed`'s and the sums are theirs in its order, in compiled code."""
+        if not len(paths):
+            return []
+        vx, vy, cum, _, first, counts, lengths, offset = _vertices(paths)
+        n = np.ceil(lengths / step_m).astype(np.int64)
+        if self._mark is None:
+            self._mark = np.zeros(self.logdet.size, np.int8)
+        sums, cells = _terms_kernel(vx, vy, cum, first, counts, n, offset, float(step_m),
+                                    float(self.origin[0]), float(self.origin[1]),
+                                    self.res, self.shape[0], self.shape[1], self.logdet,
+                                    self.logdet_min if relative else 0.0, relative,
+                                    self._mark)
         return [Terms(float(u), float(d), int(c))
-                for u, d, c in zip(sums, lengths, counts, strict=True)]
+                for u, d, c in zip(sums, lengths, cells, strict=True)]
 
     def terms(self, path: np.ndarray, step_m: float) -> Terms:
         return self.terms_of([path], step_m)[0]
