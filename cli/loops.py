@@ -48,6 +48,8 @@ def loops(
                   f"does){left}", highlight=False)
     if not s["loops"]:
         out.print(f"{file}: no accepted loop closure to audit")
+        if checks is not None:  # what --why is for: why no revisit closed a loop
+            _print_why(checks)
         return
     out.print(
         f"{file}: {s['loops']} loops ({s['one_direction']} measure one direction only), "

@@ -316,6 +316,20 @@ def test_loops_why_reruns_slam_and_says_how_every_candidate_ended(laps_run):
     assert data["verifications"]["outcomes"].get("verified", 0) >= len(loops)
 
 
+def test_loops_why_says_how_the_candidates_ended_when_none_was_accepted(tmp_path):
+    # what --why is for: a run whose revisits closed no loop. Here no candidate can pass the
+    # fitness test (every source point within reach of the target), so none is accepted
+    path = tmp_path / "none.mcap"
+    cfg = load_config(run={"max_sim_time_s": 400.0}, mission={"world": LAPS},
+                      control={"pose_source": "slam/pose"}, slam={"loop_min_fitness": 1.0})
+    launch("explore", graph("explore"), cfg, "inproc", path)
+    graph_, _ = graph_feed.last(iter_envelopes(path))
+    assert not [f for f in graph_.factors if f.kind == "loop"]
+    out = run_cli("loops", str(path), "--why", check=True, timeout=300).stdout
+    assert "no accepted loop closure to audit" in out
+    assert "loop candidates verified:" in out and "fitness" in out and "keyframes" in out
+
+
 def test_loop_audit_of_a_mission_audits_its_own_loops_against_the_priors_truth(laps_run,
                                                                               tmp_path):
     # a mission on the laps exploration: its graph holds the prior's keyframes (on the
