@@ -46,6 +46,12 @@ def loops(
         out.print(f"{file} is a mission on {result.prior}: its {result.prior_loops} loops of "
                   f"the prior itself are not audited here (`vmnav loops` on the exploration "
                   f"does){left}", highlight=False)
+    if result.views is not None:
+        v = result.views
+        out.print(f"  of its {v.keyframes} keyframes, {v.near} passed within {v.radius_m:g} m "
+                  f"of a prior keyframe, {v.in_heading} of one within {v.max_heading_deg:g} deg "
+                  "of their heading: only those can be loop candidates (final estimates)",
+                  highlight=False)
     if not s["loops"]:
         out.print(f"{file}: no accepted loop closure to audit")
         if checks is not None:  # what --why is for: why no revisit closed a loop

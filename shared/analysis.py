@@ -12,10 +12,12 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+from pydantic import ValidationError
 from shapely.geometry import LineString, Point
 
 from vmnav.shared import topics
 from vmnav.shared.config import VmnavConfig, config_from_json
+from vmnav.shared.errors import RecordingError
 from vmnav.shared.geometry import arc_lengths, polyline_length
 from vmnav.shared.recording import iter_envelopes, read_metadata
 
@@ -44,8 +46,21 @@ class RunData:
 
 
 def recorded_config(path: Path) -> VmnavConfig | None:
+    """The config recorded in `path`, None when it holds none. A config this version of vmnav
+    cannot read (one written by another version: a field it does not know, or lacks) is a
+    RecordingError that names the field."""
     meta = read_metadata(path).get("vmnav.config")
-    return config_from_json(meta["json"]) if meta else None
+    if not meta:
+        return None
+    try:
+        return config_from_json(meta["json"])
+    except ValidationError as exc:
+        first = exc.errors()[0]
+        where = ".".join(str(p) for p in first["loc"])
+        raise RecordingError(
+            f"{path} was recorded with a config this vmnav cannot read ({where}: "
+            f"{first['msg'].lower()}): it was written by another version of vmnav; read it "
+            "with that version") from None
 
 
 def load_run(path: Path, allow_truncated: bool = False) -> RunData:

@@ -23,6 +23,12 @@ exploration's clock: the prior's own loops are left to the exploration's audit, 
 prior keyframe takes that keyframe's truth (and scans) from the prior's recording
 (`mission.prior`), or is counted as left out when that recording is not at hand or has no truth.
 
+In a mission, `PriorViews` says how much of the drive could have closed a loop to the prior at
+all: how many of its keyframes passed within `slam.loop_search_radius_m` of a prior keyframe, and
+how many of those within `slam.loop_max_heading_deg` of its heading, by the final estimates. Only
+the latter are loop candidates (a forward-looking sonar sees the same faces only from similar
+headings), so a mission near the prior's route but across its headings closes none.
+
 `verifications` answers the other question, why a revisit closed no loop: it re-runs SLAM on the
 recording (`shared/offline.py`, the same outputs as the recorded run's) and returns how the
 verification of every candidate ended (`LoopCloser.outcomes`: the test it failed, or verified),
@@ -91,6 +97,35 @@ class LoopRow:
 
 
 @dataclass(frozen=True)
+class PriorViews:
+    """A mission's keyframes against the prior's (module docstring)."""
+
+    keyframes: int
+    near: int  # within radius_m of a prior keyframe, in any heading
+    in_heading: int  # ... of one within max_heading_deg of its own heading
+    radius_m: float
+    max_heading_deg: float
+
+
+def prior_views(poses: np.ndarray, first_own: int, radius_m: float, max_heading_deg: float
+                ) -> PriorViews:
+    """`PriorViews` of the keyframes from `first_own` on, against those before it; `poses`
+    (N, 3): x, y, yaw of every keyframe, prior's first."""
+    prior, own = poses[:first_own], poses[first_own:]
+    near = np.zeros(len(own), bool)
+    in_heading = np.zeros(len(own), bool)
+    if len(prior) and len(own):
+        d = np.hypot(own[:, None, 0] - prior[None, :, 0], own[:, None, 1] - prior[None, :, 1])
+        turn = np.abs(np.remainder(own[:, None, 2] - prior[None, :, 2] + math.pi, math.tau)
+                      - math.pi)
+        close = d <= radius_m
+        near = close.any(axis=1)
+        in_heading = (close & (turn <= math.radians(max_heading_deg))).any(axis=1)
+    return PriorViews(len(own), int(near.sum()), int(in_heading.sum()), radius_m,
+                      max_heading_deg)
+
+
+@dataclass(frozen=True)
 class LoopAudit:
     rows: list[LoopRow]
     # a mission's recording: loops of the prior itself (audit them on the exploration), and
@@ -98,6 +133,7 @@ class LoopAudit:
     prior_loops: int = 0
     unaudited: int = 0
     prior: str | None = None
+    views: PriorViews | None = None  # a mission's: where it could have closed loops to the prior
 
     def summary(self) -> dict[str, float | int]:
         if not self.rows:
@@ -124,6 +160,7 @@ class LoopAudit:
         return {"summary": analysis._json_figures(self.summary()),
                 "prior": self.prior, "prior_loops": self.prior_loops,
                 "unaudited": self.unaudited,
+                "prior_views": asdict(self.views) if self.views is not None else None,
                 "loops": [analysis._json_figures(asdict(r)) for r in self.rows]}
 
 
@@ -217,8 +254,11 @@ def audit(path: Path, allow_truncated: bool = False) -> LoopAudit:
             prior_heading_error_deg=math.degrees(math.remainder(
                 heading_error(i) - heading_error(j), math.tau)),
             floor_error_m=floor_m, floor_heading_error_deg=floor_deg, range_m=rng))
+    views = prior_views(np.array(graph.poses, dtype=float).reshape(-1, 3), first_own,
+                        slam.loop_search_radius_m, slam.loop_max_heading_deg
+                        ) if first_own > 0 else None
     return LoopAudit(rows, prior_loops, unaudited,
-                     cfg.mission.prior if first_own > 0 else None)
+                     cfg.mission.prior if first_own > 0 else None, views)
 
 
 def _prior_recording(cfg: VmnavConfig) -> tuple[analysis.RunData, dict[int, np.ndarray]] | None:

@@ -357,9 +357,15 @@ def test_loop_audit_of_a_mission_audits_its_own_loops_against_the_priors_truth(l
     assert [(r.old_key, r.new_key) for r in result.rows] == own_loops
     for r in result.rows:  # against the right truth, a loop to the prior is right
         assert r.error_m < 1.0 and abs(r.heading_error_deg) < 3 and r.floor_error_m < 1.0
+    # every keyframe that closed a loop to the prior passed near one in its heading
+    v = result.views
+    assert v is not None and v.keyframes == len(graph_.keys) - first_own
+    to_prior_keys = {i for j, i in own_loops if j < first_own}
+    assert len(to_prior_keys) <= v.in_heading <= v.near <= v.keyframes
     prior.unlink()  # without the prior's recording, the loops to its keyframes are left out
     result = audit(path)
     to_prior = sum(j < first_own for j, _ in own_loops)
     assert result.unaudited == to_prior and len(result.rows) == len(own_loops) - to_prior
     table = run_cli("loops", str(path), check=True).stdout
     assert "not audited here" in table and "left out" in table
+    assert f"of its {v.keyframes} keyframes, {v.near} passed within" in table
