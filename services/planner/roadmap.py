@@ -18,10 +18,11 @@ from functools import cached_property
 from typing import Any
 
 import numpy as np
-from scipy import ndimage, sparse
+from scipy import sparse
 from scipy.spatial import cKDTree
 
 from vmnav.services.planner.astar import Graph
+from vmnav.shared.distance import edt
 from vmnav.shared.geometry import arc_lengths
 from vmnav.shared.messages import OccupancyGrid
 
@@ -62,7 +63,7 @@ class ClearanceMap:
 
     def _distance(self, obstacle: np.ndarray) -> np.ndarray:
         """Metres from each cell's centre to the nearest obstacle cell's (at most reach_m)."""
-        d = ndimage.distance_transform_edt(~obstacle) * self.res
+        d = edt(~obstacle) * self.res
         return d if self.reach_m is None else np.minimum(d, self.reach_m)
 
     def widened(self, clearance_m: float) -> ClearanceMap:

@@ -24,8 +24,9 @@ from collections.abc import Callable, Iterator
 from dataclasses import dataclass
 
 import numpy as np
-from scipy.ndimage import distance_transform_edt
 from scipy.spatial import cKDTree
+
+from vmnav.shared.distance import edt
 
 
 @dataclass(frozen=True)
@@ -131,7 +132,7 @@ def _near_target(target: np.ndarray, reach_m: float,
     occupied = np.ones(shape, dtype=bool)
     idx = np.floor((target - lo) / cell).astype(int)
     occupied[idx[:, 0], idx[:, 1]] = False
-    return distance_transform_edt(occupied) * cell <= inlier_m, lo, cell
+    return edt(occupied) * cell <= inlier_m, lo, cell
 
 
 def _counts(source: np.ndarray, near: np.ndarray, lo: np.ndarray, cell: float,
