@@ -14,7 +14,7 @@ from vmnav.shared.config import VmnavConfig
 from vmnav.shared.geometry import wrap_angle
 
 
-def drive(seed: int, with_bias: bool, duration_s: float = 600.0):
+def drive(seed: int, with_bias: bool, duration_s: float = 600.0, held: bool = True):
     """A 1 m/s drive with gentle turns, sensed by the sim's DVL and IMU models (seeded); the
     filter's heading error, its heading variance and bias, and the true bias, per IMU sample."""
     sim = VmnavConfig().sim
@@ -26,10 +26,12 @@ def drive(seed: int, with_bias: bool, duration_s: float = 600.0):
         else (0.0, math.inf)
     phase = rng.uniform(0, 2 * math.pi)
     start_yaw = 0.3 + 1.5 * math.sin(phase)  # known to 0.01 rad, as a run's start is
+    dt_dvl, dt_imu = 1.0 / dvl_cfg.rate_hz, 1.0 / imu_cfg.rate_hz
+    # held: the yaw-rate sample's noise lasts until the next sample, as SLAM's filter says
+    # (DeadReckoning.from_config); else as if each DVL step had a sample of its own
     f = DeadReckoning((0.0, 0.0, start_yaw + 0.01 * rng.normal()), (0.1, 0.1, 0.01),
                       dvl_cfg.sigma_mps, imu_cfg.sigma_yaw_rad, imu_cfg.sigma_yaw_rate_radps,
-                      *bias)
-    dt_dvl, dt_imu = 1.0 / dvl_cfg.rate_hz, 1.0 / imu_cfg.rate_hz
+                      *bias, yaw_rate_hold_s=dt_imu if held else None)
     next_imu, rows = 0.0, []
     for k in range(int(duration_s / dt_dvl)):
         t = k * dt_dvl
@@ -64,6 +66,21 @@ def test_bias_state_follows_the_heading_not_the_bias() -> None:
     nees_bias = float(np.mean((rows[:, 2] - rows[:, 3]) ** 2 / rows[:, 4]))
     assert 0.3 < nees_heading < 3.0
     assert 0.3 < nees_bias < 3.0
+
+
+def test_over_an_exploration_the_filter_still_knows_its_heading_error() -> None:
+    # half an hour, as an exploration lasts: the gyro's random walk has grown past the bias's
+    # sigma, and only a process noise that counts each held rate sample's whole interval keeps
+    # the heading's NEES near 1 (per DVL step alone it understates the walk 7x: NEES above 3)
+    held = np.concatenate([drive(s, True, 1800.0) for s in (10, 11)])
+    per_step = np.concatenate([drive(s, True, 1800.0, held=False) for s in (10, 11)])
+
+    def nees(rows: np.ndarray) -> float:
+        return float(np.mean(rows[:, 0] ** 2 / rows[:, 1]))
+
+    assert 0.3 < nees(held) < 3.0
+    assert nees(per_step) > 3.0
+    assert np.sqrt(np.mean(held[:, 0] ** 2)) < 1.1 * np.sqrt(np.mean(per_step[:, 0] ** 2))
 
 
 def test_without_the_state_the_heading_follows_the_bias() -> None:

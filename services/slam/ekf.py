@@ -15,6 +15,13 @@ it, and the AHRS measures yaw + b:
     b_k+1 = exp(-dt / tau) b_k  (+ noise of variance sigma_b^2 (1 - exp(-2 dt / tau))),
     z = yaw + b,  H = [0, 0, 1, 1]
 
+The yaw rate is the IMU's latest sample, held until the next one (`yaw_rate_hold_s`, the IMU's
+sample interval), so one sample's noise turns the heading for that whole interval: the
+heading's process noise per DVL step of dt is sigma_r^2 dt T_hold, the random walk the held
+samples make (sigma_r^2 dt^2, as if each DVL step had a rate sample of its own, understated it
+by T_hold / dt, 7x on vmnav's sensors, and left the filter's heading NEES at 5-7 over a whole
+exploration).
+
 The yaw-rate gyro carries the heading between AHRS samples, and a start heading known better
 than the bias lets the filter tell the two apart for as long as the gyro's random walk stays
 below the bias's sigma (about 15 min on vmnav's IMU). What the filter cannot tell apart is the
@@ -35,8 +42,12 @@ from vmnav.shared.geometry import rotation, wrap_angle
 class DeadReckoning:
     def __init__(self, start: tuple[float, float, float], start_sigmas: tuple[float, ...],
                  dvl_sigma_mps: float, yaw_sigma_rad: float, yaw_rate_sigma_radps: float,
-                 bias_sigma_rad: float = 0.0, bias_tau_s: float = math.inf) -> None:
+                 bias_sigma_rad: float = 0.0, bias_tau_s: float = math.inf,
+                 yaw_rate_hold_s: float | None = None) -> None:
+        """`yaw_rate_hold_s`: how long each yaw-rate sample is used (the IMU's sample
+        interval; None: one DVL step, as if every step had a sample of its own)."""
         self.with_bias = bias_sigma_rad > 0
+        self.yaw_rate_hold_s = yaw_rate_hold_s
         self.bias_sigma, self.bias_tau = bias_sigma_rad, bias_tau_s
         n = 4 if self.with_bias else 3
         self.ekf = ExtendedKalmanFilter(dim_x=n, dim_z=1)
@@ -59,7 +70,7 @@ class DeadReckoning:
         bias = ((imu.heading_bias_sigma_rad, imu.heading_bias_tau_s) if slam.dead_reckoning_bias
                 else (0.0, math.inf))
         return cls(start, slam.prior_sigmas, dvl.sigma_mps, imu.sigma_yaw_rad,
-                   imu.sigma_yaw_rate_radps, *bias)
+                   imu.sigma_yaw_rate_radps, *bias, yaw_rate_hold_s=1.0 / imu.rate_hz)
 
     @property
     def pose(self) -> np.ndarray:
@@ -87,11 +98,16 @@ class DeadReckoning:
             G = rotation(yaw) * dt
             Q = np.zeros((3, 3))
             Q[:2, :2] = G @ (np.eye(2) * self.q_uv) @ G.T
-            Q[2, 2] = self.q_r * dt * dt
+            Q[2, 2] = self._yaw_noise(dt)
             self.ekf.x = np.array([x + (c * u - s * v) * dt, y + (s * u + c * v) * dt,
                                    wrap_angle(yaw + self.yaw_rate * dt)])
             self.ekf.P = F @ self.ekf.P @ F.T + Q
         self.distance_m += math.hypot(u, v) * dt
+
+    def _yaw_noise(self, dt: float) -> float:
+        """The heading's process noise over a DVL step of `dt` (module docstring)."""
+        hold = dt if self.yaw_rate_hold_s is None else self.yaw_rate_hold_s
+        return self.q_r * dt * hold
 
     def _predict_with_bias(self, dt: float, u: float, v: float) -> None:
         x, y, yaw, b = self.ekf.x
@@ -102,7 +118,7 @@ class DeadReckoning:
         G = rotation(yaw) * dt
         Q = np.zeros((4, 4))
         Q[:2, :2] = G @ (np.eye(2) * self.q_uv) @ G.T
-        Q[2, 2] = self.q_r * dt * dt
+        Q[2, 2] = self._yaw_noise(dt)
         Q[3, 3] = self.bias_sigma**2 * (1.0 - phi * phi)
         self.ekf.x = np.array([x + (c * u - s * v) * dt, y + (s * u + c * v) * dt,
                                wrap_angle(yaw + self.yaw_rate * dt), phi * b])
