@@ -240,6 +240,14 @@ class SlamConfig(_Section):
                                       "heading's bias as a state (Gauss-Markov, the sigma and "
                                       "correlation time of sim.imu, the sensor's spec) instead "
                                       "of following it: services/slam/ekf.py")
+    dead_reckoning_rate_hold: bool = Field(False, description="the heading's process noise "
+                                           "counts each yaw-rate sample's noise over its "
+                                           "whole hold, the IMU's sample interval (the "
+                                           "gyro's true random walk); off: per DVL step, which "
+                                           "understates it 7x (heading NEES 4.7-6.9 over an "
+                                           "exploration). Off by default: on, one of the nine "
+                                           "priors accepts a loop 18.5 m off (README, The "
+                                           "priors)")
     heading_sigma_rad: float = Field(0.0, ge=0, description="absolute heading factor per "
                                      "keyframe from the IMU, rad; 0 (default): none, the "
                                      "paper's model (prior, odometry, ICP and loop factors "

@@ -27,8 +27,8 @@ def drive(seed: int, with_bias: bool, duration_s: float = 600.0, held: bool = Tr
     phase = rng.uniform(0, 2 * math.pi)
     start_yaw = 0.3 + 1.5 * math.sin(phase)  # known to 0.01 rad, as a run's start is
     dt_dvl, dt_imu = 1.0 / dvl_cfg.rate_hz, 1.0 / imu_cfg.rate_hz
-    # held: the yaw-rate sample's noise lasts until the next sample, as SLAM's filter says
-    # (DeadReckoning.from_config); else as if each DVL step had a sample of its own
+    # held: the yaw-rate sample's noise lasts until the next sample (slam.dead_reckoning_
+    # rate_hold); else as if each DVL step had a sample of its own (SLAM's default)
     f = DeadReckoning((0.0, 0.0, start_yaw + 0.01 * rng.normal()), (0.1, 0.1, 0.01),
                       dvl_cfg.sigma_mps, imu_cfg.sigma_yaw_rad, imu_cfg.sigma_yaw_rate_radps,
                       *bias, yaw_rate_hold_s=dt_imu if held else None)
@@ -99,3 +99,13 @@ def test_pose_is_x_y_yaw(with_bias: bool) -> None:
     f.on_dvl(0, 1.0, 0.0)
     f.on_dvl(10**9, 1.0, 0.0)  # 1 s at 1 m/s along a heading of 0.5 rad
     assert f.pose[:2] == pytest.approx([1.0 + math.cos(0.5), 2.0 + math.sin(0.5)])
+
+
+def test_slams_filter_counts_the_held_rate_noise_only_when_asked() -> None:
+    # off by default (README, "The priors": with it one prior accepted a loop 18.5 m off)
+    cfg = VmnavConfig()
+    assert DeadReckoning.from_config((0.0, 0.0, 0.0), cfg).yaw_rate_hold_s is None
+    on = cfg.with_overrides(slam={"dead_reckoning_rate_hold": True})
+    f = DeadReckoning.from_config((0.0, 0.0, 0.0), on)
+    assert f.yaw_rate_hold_s == pytest.approx(1.0 / cfg.sim.imu.rate_hz)
+    assert f._yaw_noise(0.02) == pytest.approx(f.q_r * 0.02 / cfg.sim.imu.rate_hz)

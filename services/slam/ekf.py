@@ -18,9 +18,10 @@ it, and the AHRS measures yaw + b:
 The yaw rate is the IMU's latest sample, held until the next one (`yaw_rate_hold_s`, the IMU's
 sample interval), so one sample's noise turns the heading for that whole interval: the
 heading's process noise per DVL step of dt is sigma_r^2 dt T_hold, the random walk the held
-samples make (sigma_r^2 dt^2, as if each DVL step had a rate sample of its own, understated it
-by T_hold / dt, 7x on vmnav's sensors, and left the filter's heading NEES at 5-7 over a whole
-exploration).
+samples make. sigma_r^2 dt^2, as if each DVL step had a rate sample of its own, understates it
+by T_hold / dt (7x on vmnav's sensors) and leaves the filter's heading NEES at 5-7 over a whole
+exploration; it is still SLAM's default (`slam.dead_reckoning_rate_hold` off), because with
+the true walk one of the nine priors accepted a loop 18.5 m off (README, "The priors").
 
 The yaw-rate gyro carries the heading between AHRS samples, and a start heading known better
 than the bias lets the filter tell the two apart for as long as the gyro's random walk stays
@@ -65,12 +66,14 @@ class DeadReckoning:
     def from_config(cls, start: tuple[float, float, float], config: VmnavConfig
                     ) -> DeadReckoning:
         """SLAM's filter: the start pose with `slam.prior_sigmas`, the sensors' noise from
-        `sim.dvl` and `sim.imu`, and the AHRS bias as a state when `slam.dead_reckoning_bias`."""
+        `sim.dvl` and `sim.imu`, the AHRS bias as a state when `slam.dead_reckoning_bias`, and
+        the yaw rate's noise over its hold when `slam.dead_reckoning_rate_hold`."""
         slam, dvl, imu = config.slam, config.sim.dvl, config.sim.imu
         bias = ((imu.heading_bias_sigma_rad, imu.heading_bias_tau_s) if slam.dead_reckoning_bias
                 else (0.0, math.inf))
+        hold = 1.0 / imu.rate_hz if slam.dead_reckoning_rate_hold else None
         return cls(start, slam.prior_sigmas, dvl.sigma_mps, imu.sigma_yaw_rad,
-                   imu.sigma_yaw_rate_radps, *bias, yaw_rate_hold_s=1.0 / imu.rate_hz)
+                   imu.sigma_yaw_rate_radps, *bias, yaw_rate_hold_s=hold)
 
     @property
     def pose(self) -> np.ndarray:
