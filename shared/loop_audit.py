@@ -48,6 +48,7 @@ import numpy as np
 from vmnav.shared import analysis, graph_feed, topics
 from vmnav.shared.config import VmnavConfig
 from vmnav.shared.errors import RecordingError
+from vmnav.shared.geometry import wrap_angles
 from vmnav.shared.prior import load_prior
 from vmnav.shared.recording import iter_envelopes
 
@@ -116,8 +117,7 @@ def prior_views(poses: np.ndarray, first_own: int, radius_m: float, max_heading_
     in_heading = np.zeros(len(own), bool)
     if len(prior) and len(own):
         d = np.hypot(own[:, None, 0] - prior[None, :, 0], own[:, None, 1] - prior[None, :, 1])
-        turn = np.abs(np.remainder(own[:, None, 2] - prior[None, :, 2] + math.pi, math.tau)
-                      - math.pi)
+        turn = np.abs(wrap_angles(own[:, None, 2] - prior[None, :, 2]))
         close = d <= radius_m
         near = close.any(axis=1)
         in_heading = (close & (turn <= math.radians(max_heading_deg))).any(axis=1)

@@ -62,9 +62,9 @@ def samples_with_headings(paths: Sequence[np.ndarray], step_m: float
 
 def _vertices(paths: Sequence[np.ndarray]) -> tuple[np.ndarray, ...]:
     """The paths' vertices concatenated, and what sampling them needs: (x, y, each vertex's
-    arc length within its path, each segment's length (0 between two paths), each path's first
-    vertex, vertex count, length, and the offset that keeps the paths apart in one sorted array
-    of arc lengths)."""
+    path, its arc length within its path, each segment's length (0 between two paths), each
+    path's first vertex, vertex count, length, and the offset that keeps the paths apart in one
+    sorted array of arc lengths)."""
     verts = [np.asarray(p, dtype=float).reshape(-1, 2) for p in paths]
     counts = np.array([len(v) for v in verts], dtype=np.int64)
     V = np.concatenate(verts) if verts else np.zeros((0, 2))
@@ -77,13 +77,12 @@ def _vertices(paths: Sequence[np.ndarray]) -> tuple[np.ndarray, ...]:
     cum -= np.repeat(cum[first], counts)  # arc length within each path
     total = cum[first + counts - 1]
     offset = np.cumsum(total + 1.0) - (total + 1.0)
-    return vx, vy, cum, seg, first, counts, total, offset
+    return vx, vy, pid_v, cum, seg, first, counts, total, offset
 
 
 def _samples(paths: Sequence[np.ndarray], step_m: float, headings: bool
              ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray | None]:
-    vx, vy, cum, seg, first, counts, total, offset = _vertices(paths)
-    pid_v = np.repeat(np.arange(len(counts)), counts)
+    vx, vy, pid_v, cum, seg, first, counts, total, offset = _vertices(paths)
     n = np.ceil(total / step_m).astype(np.int64)
     pid_s = np.repeat(np.arange(len(counts)), n)
     s = (np.arange(n.sum()) - np.repeat(np.cumsum(n) - n, n)) * step_m
@@ -213,7 +212,7 @@ class CostMap:
         The cells are `crossed`'s and the sums are theirs in its order, in compiled code."""
         if not len(paths):
             return []
-        vx, vy, cum, _, first, counts, lengths, offset = _vertices(paths)
+        vx, vy, _, cum, _, first, counts, lengths, offset = _vertices(paths)
         n = np.ceil(lengths / step_m).astype(np.int64)
         if self._mark is None:
             self._mark = np.zeros(self.logdet.size, np.int8)
