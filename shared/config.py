@@ -325,12 +325,30 @@ class SlamConfig(_Section):
                                      "of drift; the rival test rejects what repeats inside")
     loop_search_step_m: float = Field(0.5, gt=0)
     loop_rival_max_m: float = Field(15.0, ge=0, description="uniqueness test: look for rival "
-                                    "alignments as far as 3 sigma of the estimate, at most this")
+                                    "alignments as far as 3 sigma of the estimate, at most this. "
+                                    "30 (the sonar's range) re-run on the nine priors: fish "
+                                    "farm seed 0's graph 2.32 to 5.00 m, the loops it rejects "
+                                    "were right; with dead_reckoning_rate_hold it stops "
+                                    "bridge-tunnel seed 1's loops a bent (18 m) off")
     loop_rival_exclude_m: float = Field(3.0, gt=0, description="a rival lies at least this far "
                                         "from the match")
     loop_max_rival_ratio: float = Field(0.9, gt=0, description="reject a loop when a rival "
                                         "puts this share of the match's points near the target "
                                         "(within loop_refine_distance_m)")
+    loop_rival_in_view: bool = Field(False, description="the uniqueness test scores a rival "
+                                     "on the source points it lays where the target's sonar "
+                                     "looked, as a share of them (registration.Seen), so that "
+                                     "structure one period away is a rival even where the "
+                                     "shifted source hangs off the end of the target's view "
+                                     "(tests/test_loops.py: a trestle one bent off; it needs "
+                                     "loop_rival_max_m beyond the period). Off: re-run on the "
+                                     "nine priors with loop_rival_max_m = 30 it rejects right "
+                                     "loops too (3x dead reckoning on 2 of 9 instead of 3; "
+                                     "with dead_reckoning_rate_hold as well, 4 of 9, but loops "
+                                     "within 1 m on 5 of 9 instead of 8: README, The priors)")
+    loop_rival_min_overlap: float = Field(0.5, gt=0, le=1, description="... a shift that keeps "
+                                          "less than this share of the source in the target's "
+                                          "view is no rival")
     loop_inlier_m: float = Field(1.5, gt=0, description="a point within this of the target "
                                  "counts for the sampled search's consensus")
     loop_search_deg: float = Field(4.0, ge=0, description="heading half-width of the sampled "

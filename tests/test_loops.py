@@ -271,3 +271,75 @@ def test_a_match_whose_restarts_agree_across_the_quay_only_is_kept_along_it():
             true = gtsam.Pose2(*view.truth[loop.j]).between(gtsam.Pose2(*view.truth[loop.i]))
             err = gtsam.Pose2.Logmap(true.between(loop.z))
             assert np.all(np.abs(err) <= 3 * np.sqrt(np.diag(loop.covariance)) + 0.05)
+
+
+# -- a trestle: pile bents every 18 m, revisited with the estimate one bent off
+
+
+def _trestle_laps(drift_m, sigma_m):
+    """Eastward beside a trestle (bents of four piles every 18 m), twice; the second lap's
+    estimate is off by drift_m along it, with marginals of sigma_m."""
+    rng = np.random.default_rng(4)
+    a = np.linspace(0, 2 * np.pi, 24, endpoint=False)
+    world = np.vstack([np.column_stack([bx + 0.5 * np.cos(a), py + 0.5 * np.sin(a)])
+                       for bx in np.arange(0.0, 240.0, 18.0) for py in (16.0, 19.0, 22.0, 25.0)])
+    world = world + rng.normal(0, 0.05, world.shape)
+    xs = np.arange(0.0, 200.0, 3.0)
+    truth = [(x, 10.0, 0.0) for x in xs] * 2
+    n = len(xs)
+    est = truth[:n] + [(x + drift_m, y - 0.5, th) for x, y, th in truth[n:]]
+    view = _View(truth, est, [0.2] * n + [sigma_m] * n, [_scan(world, p, rng) for p in truth])
+    return view, n
+
+
+def _worst_error(view, closer):
+    worst = 0.0
+    for loop in closer.accepted:
+        true = gtsam.Pose2(*view.truth[loop.j]).between(gtsam.Pose2(*view.truth[loop.i]))
+        err = gtsam.Pose2.Logmap(true.between(loop.z))
+        worst = max(worst, math.hypot(err[0], err[1]))
+    return worst
+
+
+def test_the_target_view_is_the_union_of_its_sonar_fans():
+    seen = registration.Seen(np.array([[0.0, 0.0, 0.0], [10.0, 0.0, math.pi / 2]]), 30.0,
+                             math.radians(65.0))
+    lo, cell = np.array([-50.0, -50.0]), 0.5
+    raster = seen.raster((200, 200), lo, cell)
+
+    def at(x, y):
+        return bool(raster[int((x - lo[0]) / cell), int((y - lo[1]) / cell)])
+
+    assert at(29.0, 0.0) and not at(31.0, 0.0)  # the range, ahead of the first
+    assert at(5.0, 10.0) and not at(-5.0, -10.0)  # 63 deg off: in; behind: out
+    assert at(10.0, 28.0) and not at(10.0, -28.0)  # the second looks north, not south
+
+
+def test_a_trestle_one_bent_off_is_ambiguous_even_where_the_view_ends():
+    # the estimate is a whole bent (18 m) off, beyond the sampled search (12 m): the search
+    # finds the bent nearest the estimate, a wrong match that fits perfectly. The rival test
+    # must find the right one, a bent away, and reject. Over a 15 m window it cannot (63 wrong
+    # loops); over 30 m it does, except where the shifted source hangs off the end of the
+    # target's view and fits only 0.85 as well (7 wrong loops); scored on what the target's
+    # sonar saw, every one is rejected
+    view, n = _trestle_laps(18.0, 7.0)
+    keys = range(n, 2 * n)
+    narrow = _run(view, _params(loop_rival_max_m=15.0, loop_rival_in_view=False), keys)
+    assert len(narrow.accepted) > 20 and _worst_error(view, narrow) > 17.0
+    blind = _run(view, _params(loop_rival_max_m=30.0, loop_rival_in_view=False), keys)
+    assert blind.accepted and _worst_error(view, blind) > 17.0
+    in_view = _run(view, _params(loop_rival_max_m=30.0, loop_rival_in_view=True), keys)
+    assert not in_view.accepted
+    assert sum(o == "rivals" for _, _, o in in_view.outcomes) > 50
+
+
+def test_a_trestle_revisited_within_the_search_closes_right_loops():
+    # drifted 6 m, a third of a bent: the sampled search reaches the right match, and the
+    # uniqueness test in view keeps it (a match that fixes one direction only is judged over
+    # the whole rival window: at 15 m, three loops 3.5 m off got through)
+    view, n = _trestle_laps(6.0, 3.0)
+    closer = _run(view, _params(loop_rival_max_m=30.0, loop_rival_in_view=True), range(n, 2 * n))
+    assert len(closer.accepted) >= 20
+    assert _worst_error(view, closer) < 1.0
+    narrow = _run(view, _params(loop_rival_max_m=15.0, loop_rival_in_view=True), range(n, 2 * n))
+    assert _worst_error(view, narrow) > 3.0

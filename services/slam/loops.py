@@ -37,7 +37,10 @@ Verification of a match (source: the new keyframe and `source_keyframes` before 
 5. uniqueness: no rival alignment, offset by at least `rival_exclude_m` along a fixed direction
    and within 3 sigma, fits as well (`registration.rival_ratio`): a trestle's piles repeat; a
    match that fixes one direction only must be unique over `rival_max_m` whatever the sigma
-   (parallel faces: the finger docks of a marina's slips);
+   (parallel faces: the finger docks of a marina's slips); with `rival_in_view`, a rival is
+   scored only on the source points it lays where the target's sonar looked
+   (`registration.Seen`), so that structure one period away is a rival even where the shifted
+   source hangs off the end of the target's view;
 6. the loop factor: the match's covariance (inflated, plus the ICP noise floor) along the fixed
    directions; along a free one the measurement is the estimate's own and its sigma is
    `free_sigma_m`, so the factor says nothing there.
@@ -56,7 +59,7 @@ from scipy.spatial import cKDTree
 
 from vmnav.services.slam import registration
 from vmnav.services.slam.pcm import LoopCandidate, consistent, max_clique
-from vmnav.shared.config import SlamConfig
+from vmnav.shared.config import SlamConfig, SonarConfig
 
 Pose = tuple[float, float, float]
 # a stale marginal (services/slam/core.py) can be a little smaller than the current one where the
@@ -123,9 +126,16 @@ class LoopParams:
     pcm_min_clique: int
     pcm_window: int
     spread_over_ticks: bool = True
+    rival_in_view: bool = False
+    rival_min_overlap: float = 0.5
+    sonar_range_m: float = 30.0
+    sonar_half_aperture_rad: float = math.radians(65.0)
 
     @classmethod
-    def from_config(cls, cfg: SlamConfig) -> LoopParams:
+    def from_config(cls, cfg: SlamConfig, sonar: SonarConfig | None = None) -> LoopParams:
+        """`sonar`: the sonar's range and aperture (where a keyframe's view ends, for the
+        uniqueness test in view); the paper's 30 m and +-65 deg without it."""
+        sonar = sonar or SonarConfig()
         return cls(
             search_radius_m=cfg.loop_search_radius_m, gate_sigmas=cfg.loop_gate_sigmas,
             min_separation=cfg.loop_min_separation, candidates=cfg.loop_candidates,
@@ -150,7 +160,10 @@ class LoopParams:
             covariance_inflation=cfg.loop_covariance_inflation, floor_sigmas=cfg.loop_sigmas,
             odometry_sigmas=cfg.odometry_sigmas, pcm_chi2=cfg.pcm_chi2,
             pcm_min_clique=cfg.pcm_min_clique, pcm_window=cfg.pcm_window,
-            spread_over_ticks=cfg.loop_spread_over_ticks)
+            spread_over_ticks=cfg.loop_spread_over_ticks,
+            rival_in_view=cfg.loop_rival_in_view, rival_min_overlap=cfg.loop_rival_min_overlap,
+            sonar_range_m=sonar.range_max_m, sonar_half_aperture_rad=math.radians(
+                max(abs(sonar.aperture_min_deg), abs(sonar.aperture_max_deg))))
 
 
 def _xy_sigma(cov: np.ndarray) -> float:
@@ -265,8 +278,8 @@ class LoopCloser:
         span = p.submap_keyframes
         # the target stays within j's own run (prior or mission)
         lo, hi = (0, view.first_key) if j < view.first_key else (view.first_key, key)
-        target = view.submap(range(max(lo, j - span),
-                                   min(hi, key - p.min_separation + 1, j + span + 1)), old)
+        target_keys = range(max(lo, j - span), min(hi, key - p.min_separation + 1, j + span + 1))
+        target = view.submap(target_keys, old)
         if len(target) < p.min_points:
             return self._ended(row, "target points")
         # the position from the estimate; the relative heading from dead reckoning, whose
@@ -352,9 +365,15 @@ class LoopCloser:
             # marginal says, the wrong face of a row of parallel ones fits just as well, and
             # nothing else in the scan tells them apart: it must be unique over the widest window
             rival_m = p.rival_max_m
+        seen = None
+        if p.rival_in_view:
+            fans = [old.between(view.pose(k)) for k in target_keys]
+            seen = registration.Seen(np.array([(f.x(), f.y(), f.theta()) for f in fans]),
+                                     p.sonar_range_m, p.sonar_half_aperture_rad,
+                                     p.rival_min_overlap)
         if registration.rival_ratio(source, target, match.pose, rival_m, p.search_step_m,
                                     p.refine_distance_m, p.rival_exclude_m,
-                                    directions=fixed) > p.max_rival_ratio:
+                                    directions=fixed, seen=seen) > p.max_rival_ratio:
             self._ambiguous += 1
             return self._ended(row, "rivals")
         yield

@@ -178,9 +178,37 @@ def sampled_search(source: np.ndarray, target: np.ndarray, guess: tuple[float, f
     return best, best_count
 
 
+@dataclass(frozen=True)
+class Seen:
+    """Where a submap's sonar looked: fans of `range_m` and +-`half_aperture_rad` from each of
+    `poses` (x, y, heading in the submap's frame)."""
+
+    poses: np.ndarray
+    range_m: float
+    half_aperture_rad: float
+    min_overlap: float = 0.5
+
+    def raster(self, shape: tuple[int, ...], lo: np.ndarray, cell: float) -> np.ndarray:
+        """The cells (centres) of a raster of `shape` from `lo` that some fan covers."""
+        xs = lo[0] + (np.arange(shape[0]) + 0.5) * cell
+        ys = lo[1] + (np.arange(shape[1]) + 0.5) * cell
+        out = np.zeros(shape, dtype=bool)
+        for x, y, th in np.asarray(self.poses, dtype=float).reshape(-1, 3):
+            i0, i1 = np.searchsorted(xs, [x - self.range_m, x + self.range_m])
+            j0, j1 = np.searchsorted(ys, [y - self.range_m, y + self.range_m])
+            dx = xs[i0:i1, None] - x
+            dy = ys[None, j0:j1] - y
+            r = np.hypot(dx, dy)
+            bearing = np.arctan2(dy, dx) - th
+            bearing = np.abs(np.arctan2(np.sin(bearing), np.cos(bearing)))
+            out[i0:i1, j0:j1] |= (r <= self.range_m) & (bearing <= self.half_aperture_rad)
+        return out
+
+
 def rival_ratio(source: np.ndarray, target: np.ndarray, pose: tuple[float, float, float],
                 half_m: float, step_m: float, inlier_m: float, exclude_m: float,
-                max_points: int = 300, directions: np.ndarray | None = None) -> float:
+                max_points: int = 300, directions: np.ndarray | None = None,
+                seen: Seen | None = None) -> float:
     """How well the best shift of at least `exclude_m` (within `half_m`) scores against the
     match itself: source points within `inlier_m` of the target there over here. Near 1 where
     the structure repeats (a trestle's piles every 10 m, a row of slip piles): the match is one
@@ -188,18 +216,32 @@ def rival_ratio(source: np.ndarray, target: np.ndarray, pose: tuple[float, float
 
     `directions` (unit rows, from `constrained_directions`): a shift counts as a rival only by
     its part along them. Along a straight wall every slide fits as well, but the match does not
-    claim to measure that slide, so it is no rival."""
+    claim to measure that slide, so it is no rival.
+
+    `seen` (the target keyframes' sonar fans): a shift is scored only on the source points it
+    lays where the target's sonar looked, as a share of them, against the match's own share. A
+    point laid beyond the target's view is no evidence against the shift: without `seen`, a
+    trestle's bents one period off score 0.85 of the match where the period-shifted source
+    hangs off the end of the target's view, and pass for unique. A shift that keeps less than
+    `seen.min_overlap` of the source in view is no rival (too little to judge)."""
     source = thin(source, max_points)
     near, lo, cell = _near_target(target, half_m, inlier_m)
     offsets = np.arange(-half_m, half_m + 1e-9, step_m)
     offsets = offsets - offsets[np.argmin(np.abs(offsets))]  # the grid passes through pose
     counts = _counts(source, near, lo, cell, pose, offsets)
-    here = counts[np.argmin(np.abs(offsets)), np.argmin(np.abs(offsets))]
+    zero = np.argmin(np.abs(offsets))
     shift = np.stack(np.broadcast_arrays(offsets[:, None], offsets[None, :]), axis=-1)
     if directions is not None:
         shift = shift @ np.asarray(directions).T
     far = np.linalg.norm(shift, axis=-1) >= exclude_m
-    return float(counts[far].max()) / max(int(here), 1) if far.any() else 0.0
+    if seen is None:
+        here = counts[zero, zero]
+        return float(counts[far].max()) / max(int(here), 1) if far.any() else 0.0
+    inside = _counts(source, seen.raster(near.shape, lo, cell), lo, cell, pose, offsets)
+    share = counts / np.maximum(inside, 1)
+    far &= inside >= seen.min_overlap * len(source)
+    here = share[zero, zero]
+    return float(share[far].max()) / max(float(here), 1e-9) if far.any() else 0.0
 
 
 def same_side_share(source: np.ndarray, target: np.ndarray, pose: tuple[float, float, float],

@@ -21,7 +21,8 @@ def make(name: str, ctx: RunContext) -> Slam:
     x0, y0, x1, y1 = world.bounds_m
     occupancy = DeformableOccupancy((x0 - m, y0 - m, x1 + m, y1 + m), cfg.occupancy_resolution_m,
                                     cfg.occupancy_hit, cfg.occupancy_miss, cfg.occupancy_clamp)
-    slam = Slam(name, cfg, dr, occupancy, LoopCloser(LoopParams.from_config(cfg)))
+    loops = LoopCloser(LoopParams.from_config(cfg, ctx.config.sim.sonar))
+    slam = Slam(name, cfg, dr, occupancy, loops)
     if ctx.config.mission.prior is not None:
         prior = load_prior(ctx.config.mission.prior)
         slam.load_prior(prior.graph, prior.scans)
