@@ -27,6 +27,7 @@ import numpy as np
 from scipy.spatial import cKDTree
 
 from vmnav.shared.distance import edt
+from vmnav.shared.geometry import wrap_angles
 
 
 @dataclass(frozen=True)
@@ -199,8 +200,7 @@ class Seen:
             dx = xs[i0:i1, None] - x
             dy = ys[None, j0:j1] - y
             r = np.hypot(dx, dy)
-            bearing = np.arctan2(dy, dx) - th
-            bearing = np.abs(np.arctan2(np.sin(bearing), np.cos(bearing)))
+            bearing = np.abs(wrap_angles(np.arctan2(dy, dx) - th))
             out[i0:i1, j0:j1] |= (r <= self.range_m) & (bearing <= self.half_aperture_rad)
         return out
 
