@@ -173,15 +173,16 @@ def test_mission_rejects_bad_goals_and_planners(prior, tmp_path):
 
 
 def test_a_planner_failure_ends_the_mission_with_its_reason(prior, tmp_path):
-    # a clearance wider than the basin: no milestone is free, no path exists
-    cfg = mission_config(prior, 1, "sd", sim_s=30.0).with_overrides(
-        planner={"clearance_m": 30.0})
+    # one replan allowed: the goal is 60 m off, the first path ends 25 m along (d_sd), and the
+    # replan at its end is one too many
+    cfg = mission_config(prior, 1, "sd", sim_s=90.0).with_overrides(
+        planner={"max_replans": 1})
     path = tmp_path / "fail.mcap"
     result = launch("mission", graph("mission"), cfg, "inproc", path)
     assert result.status.state == "failed" and result.stop_reason == "terminal"
-    assert result.status.reason.startswith("planner: the goal (70.0, 10.0) lies inside")
-    (failed,) = [e.decode() for e in iter_envelopes(path) if e.topic == topics.PATH]
-    assert failed.kind == "none" and failed.failure == "goal_occupied"  # typed, in the record
+    assert result.status.reason == "planner: no arrival after 1 replans (planner.max_replans)"
+    failed = [e.decode() for e in iter_envelopes(path) if e.topic == topics.PATH][-1]
+    assert failed.kind == "none" and failed.failure == "too_many_replans"  # typed, recorded
     assert inspect(path).truncated is False  # the recording is finished
 
 

@@ -363,6 +363,35 @@ def test_planner_fails_when_no_path_exists():
     assert isinstance(NoPathFound("x"), VmnavError)  # the CLI prints it as one line
 
 
+def test_a_goal_within_the_clearance_of_a_wall_is_approached_not_refused():
+    # drift can map a wall a few metres from where it is, and so within the clearance of a
+    # goal that lies 10 m from it: here the goal is 1.5 m off the wall's face (3 m clearance)
+    goal = np.array([43.5, 20.0])
+    p = small_planner("sd")
+    (path,) = [e.decode() for e in p.step(0, planner_inbox(goal, (25.0, 22.0), grid_with([WALL])))
+               if e.topic == topics.PATH]
+    assert path.kind == "sd" and path.final and p.current.goal_within_clearance
+    assert np.allclose(path.path[-1], goal)
+    # ... by a path that keeps the clearance except near its two ends, and misses the wall there
+    pts = polyline_samples(np.array(path.path), 0.25)
+    c = p.base
+    ends = c.near_end(pts, pts[0]) | c.near_end(pts, goal)
+    assert c.free(pts[~ends]).all() and c.free(pts[ends], clearance=False).all()
+    assert not c.free(goal[None])[0]  # the goal is within the clearance
+    # the same map again is no reason to replan (near the goal only obstacles count) ...
+    assert p.step(1, [Envelope.wrap(topics.SLAM_OCCUPANCY, 1, grid_with([WALL]))]) == []
+    # ... a wall laid across the approach is
+    across = grid_with([WALL, (34.0, 20.0, 35.0, 22.5)])
+    out = [e.decode() for e in p.step(2, [Envelope.wrap(topics.SLAM_OCCUPANCY, 2, across)])
+           if e.topic == topics.PATH]
+    assert out and out[0].trigger == "blocked"
+    # a goal inside the wall is still refused, and one with room for the clearance is planned
+    # as it always was
+    q = small_planner("sd")
+    q.step(0, planner_inbox((40.0, 20.0), (25.0, 22.0), grid_with([WALL])))
+    assert q.current is not None and not q.current.goal_within_clearance
+
+
 def test_planner_fails_after_too_many_replans():
     p = Planner("planner", PlannerConfig(roadmap_milestones=300, strategy="sd", max_replans=1),
                 make_strategy("sd", 3.0, 0.5), (0, 0, 100, 60), 0)

@@ -7,7 +7,10 @@ outputs: planner/candidates, planner/path (per replan), planner/timing
 Once it holds a goal, a pose, an occupancy map and what its strategy requires (`vm`: the
 virtual map; `em`: the SLAM graph), it grows the roadmap (once per mission), then replans:
 
-  1. A* from the estimated position to the goal: the shortest path;
+  1. A* from the estimated position to the goal: the shortest path (keeping the clearance,
+     except within it of the vehicle and, when no other path exists, of the goal: a goal that
+     the current map puts within the clearance of a wall is approached, one inside a wall is
+     a failure);
   2. actions: N_sd shortest-distance targets along it, N_pr place-revisiting targets (Alg. 1);
   3. candidate paths: A* from the position through each action's target to the goal;
   4. the strategy scores every candidate over the whole path and picks the best;
@@ -99,6 +102,7 @@ class Current:
     waypoint: np.ndarray
     path: np.ndarray  # what the vehicle follows: from the replan's position to the waypoint
     final: bool  # the waypoint is the goal
+    goal_within_clearance: bool = False  # planned to a goal within the clearance of a wall
 
 
 def _xy(p: np.ndarray) -> str:
@@ -143,6 +147,7 @@ class Planner:
         self.replans = 0
         self.finished = False
         self._fresh_map = False
+        self._goal_within_clearance = False  # the last replan's: see _options
 
     def set_goal(self, goal: Goal) -> None:
         """Plan to `goal` from now on: what the planner held for a goal before (the path it
@@ -221,9 +226,9 @@ class Planner:
         if not (x0 <= goal[0] <= x1 and y0 <= goal[1] <= y1):
             raise GoalOutsideMap(f"the goal {_xy(goal)} is outside the map "
                                 f"({x0:g}..{x1:g} m by {y0:g}..{y1:g} m)")
-        if not self.clearance.free(goal[None])[0]:
+        if not self.clearance.free(goal[None], clearance=False)[0]:
             raise GoalOccupied(f"the goal {_xy(goal)} lies inside an obstacle of the occupancy "
-                                f"map or within the {self.cfg.clearance_m:g} m clearance of one")
+                               "map")
         here = np.array([self.pose.x_m, self.pose.y_m])
         if not self.clearance.free(here[None], clearance=False)[0]:
             raise StartOccupied(f"the vehicle's estimated position {_xy(here)} lies outside the "
@@ -238,7 +243,13 @@ class Planner:
         d = np.hypot(*(pts - here).T)
         ahead = pts[int(np.argmin(d)):]
         # the vehicle's own surroundings may be within the clearance of a wall it just saw
-        ahead = ahead[np.hypot(*(ahead - here).T) > self.clearance.clearance_m + 1.0]
+        ahead = ahead[~self.clearance.near_end(ahead, here)]
+        if self.current.goal_within_clearance:  # and so may the goal's: obstacles only there
+            assert self.goal is not None
+            near_goal = self.clearance.near_end(ahead, np.array([self.goal.x_m, self.goal.y_m]))
+            if not self.clearance.free(ahead[near_goal], clearance=False).all():
+                return True
+            ahead = ahead[~near_goal]
         return bool(len(ahead)) and not bool(self.clearance.free(ahead).all())
 
     # -- replanning
@@ -270,7 +281,8 @@ class Planner:
                 scored = self.strategy.score([o.path for o in options], beliefs)
         best = choose(scored)
         chosen = options[best]
-        self.current = Current(np.array(chosen.action.xy), chosen.followed, chosen.final)
+        self.current = Current(np.array(chosen.action.xy), chosen.followed, chosen.final,
+                               self._goal_within_clearance)
         if chosen.action.kind == "pr":
             self.visited.append(np.array(chosen.action.xy))
         self.replans += 1
@@ -304,6 +316,13 @@ class Planner:
                 sd = self.roadmap.shortest(here, goal, p_clearance=False)
             if sd is not None:
                 break
+        # Last, a goal that lies within the clearance of a wall (the map as the vehicle sees it
+        # now, e.g. a wall mapped where drift put it): the path's last metres need only miss
+        # obstacles, as its first do (`ClearanceMap.segment_free`).
+        self._goal_within_clearance = sd is None
+        if sd is None:
+            with watch.time("astar"):
+                sd = self.roadmap.shortest(here, goal, p_clearance=False, q_clearance=False)
         if sd is None:
             raise NoPathFound(
                 f"no path from {_xy(here)} to the goal {_xy(goal)} through the roadmap "
@@ -318,7 +337,8 @@ class Planner:
             w = np.array(a.xy)
             with watch.time("astar"):
                 first = self.roadmap.shortest(here, w, p_clearance=False)
-                rest = self.roadmap.shortest(w, goal) if first is not None else None
+                rest = (self.roadmap.shortest(w, goal, q_clearance=not self._goal_within_clearance)
+                        if first is not None else None)
             if first is None or rest is None:
                 continue
             options.append(Option(a, np.vstack([first.points, rest.points[1:]]), first.points,

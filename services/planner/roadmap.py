@@ -167,15 +167,25 @@ class ClearanceMap:
         return self.state_free((x, y))
 
     def segment_free(self, a: np.ndarray, b: np.ndarray, step_m: float,
-                     clearance: bool = True) -> bool:
+                     clearance: bool = True, b_clearance: bool = True) -> bool:
         """Is the segment a-b free? With clearance=False, a is the vehicle: it may lie within
         the clearance of a wall it has just seen, so the segment need only miss obstacles near
-        a (within the clearance plus a metre) and keeps the clearance beyond."""
+        a (within the clearance plus a metre) and keeps the clearance beyond. b_clearance=False
+        treats b alike (a goal that lies within the clearance of a wall: `near_end`)."""
         pts = samples(a, b, step_m)
-        if clearance:
+        if clearance and b_clearance:
             return bool(self.free(pts).all())
-        near = np.hypot(*(pts - pts[0]).T) <= self.clearance_m + 1.0
+        near = np.zeros(len(pts), dtype=bool)
+        if not clearance:
+            near |= self.near_end(pts, pts[0])
+        if not b_clearance:
+            near |= self.near_end(pts, pts[-1])
         return bool(self.free(pts[near], False).all() and self.free(pts[~near]).all())
+
+    def near_end(self, pts: np.ndarray, end: np.ndarray) -> np.ndarray:
+        """Per point: within the clearance plus a metre of `end`, where a path that starts or
+        ends within the clearance of a wall need only miss obstacles."""
+        return np.hypot(*(np.asarray(pts) - end).T) <= self.clearance_m + 1.0
 
 
 def samples(a: np.ndarray, b: np.ndarray, step_m: float) -> np.ndarray:
@@ -332,15 +342,18 @@ class Roadmap:
                 out[i] = float(d)
         return out
 
-    def shortest(self, p: np.ndarray, q: np.ndarray, p_clearance: bool = True) -> Route | None:
-        """The shortest path from p to q through the roadmap (or straight, when that is free)."""
+    def shortest(self, p: np.ndarray, q: np.ndarray, p_clearance: bool = True,
+                 q_clearance: bool = True) -> Route | None:
+        """The shortest path from p to q through the roadmap (or straight, when that is free).
+        p_clearance / q_clearance False: that end may lie within the clearance of a wall
+        (`ClearanceMap.segment_free`)."""
         assert self.map is not None, "update() the roadmap with a map first"
         p, q = np.asarray(p, dtype=float), np.asarray(q, dtype=float)
         direct = float(np.hypot(*(q - p)))
-        if self.map.segment_free(p, q, self.step, p_clearance):
+        if self.map.segment_free(p, q, self.step, p_clearance, q_clearance):
             return Route(np.array([p, q]), direct)
         src = self.links(p, p_clearance)
-        dst = self.links(q)
+        dst = self.links(q, q_clearance)
         if not src or not dst:
             return None
         found = self.graph.search(src, dst, (float(q[0]), float(q[1])))
