@@ -245,9 +245,10 @@ class SlamConfig(_Section):
                                            "whole hold, the IMU's sample interval (the "
                                            "gyro's true random walk); off: per DVL step, which "
                                            "understates it 7x (heading NEES 4.7-6.9 over an "
-                                           "exploration). Off by default: on, one of the nine "
-                                           "priors accepts a loop 18.5 m off (README, The "
-                                           "priors)")
+                                           "exploration). Off by default: on, loops more than "
+                                           "1 m off get in on more priors (4 of 9 priors "
+                                           "without one, 5 of 9 with a 30 m rival window in "
+                                           "view, against 8 of 9 off; README, The priors)")
     heading_sigma_rad: float = Field(0.0, ge=0, description="absolute heading factor per "
                                      "keyframe from the IMU, rad; 0 (default): none, the "
                                      "paper's model (prior, odometry, ICP and loop factors "

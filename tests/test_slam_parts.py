@@ -341,3 +341,24 @@ def test_a_patch_on_another_lattice_is_refused():
     grid = OccupancyGrid(0, (0.0, 0.0), 0.2, np.zeros((4, 4), np.int8))
     with pytest.raises(MessageError, match="0.5 m cells"):
         grid.patched(OccupancyGrid(1, (0.0, 0.0), 0.5, np.zeros((2, 2), np.int8)))
+
+
+def test_a_prior_map_laid_under_the_submaps_reads_back_once():
+    """`set_base` lays a prior's grid (percent, -1 unseen) in its window only; what the map
+    gives back there is the prior (to the percent); a second one is refused."""
+    from vmnav.services.slam.occupancy import DeformableOccupancy
+    from vmnav.shared.messages import OccupancyGrid
+
+    rng = np.random.default_rng(3)
+    first = np.full((60, 90), -1, np.int8)
+    first[10:50, 5:80] = rng.integers(1, 100, (40, 75))
+    occ = DeformableOccupancy((-20.0, -20.0, 80.0, 60.0), 0.2, 0.85, 0.4, 5.0)
+    occ.set_base(OccupancyGrid(0, (10.0, 5.0), 0.2, first))
+    got = occ.message(1)
+    assert got.origin_xy == pytest.approx((11.0, 7.0))  # the observed part only
+    np.testing.assert_allclose(got.occupancy, first[10:50, 5:80], atol=1)
+    outside = np.ones(occ.shape, bool)
+    outside[135:175, 155:230] = False  # the prior's observed window, x 11-26 m, y 7-15 m
+    assert occ.log_odds[~outside].any() and not occ.log_odds[outside].any()
+    with pytest.raises(ValueError, match="laid once"):
+        occ.set_base(OccupancyGrid(0, (0.0, 0.0), 0.2, first))

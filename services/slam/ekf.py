@@ -21,7 +21,10 @@ heading's process noise per DVL step of dt is sigma_r^2 dt T_hold, the random wa
 samples make. sigma_r^2 dt^2, as if each DVL step had a rate sample of its own, understates it
 by T_hold / dt (7x on vmnav's sensors) and leaves the filter's heading NEES at 5-7 over a whole
 exploration; it is still SLAM's default (`slam.dead_reckoning_rate_hold` off), because with
-the true walk one of the nine priors accepted a loop 18.5 m off (README, "The priors").
+the true walk the loops get worse: with the rival window the default 15 m, one of the nine
+priors accepts loops a trestle bent (18.5 m) off; with a 30 m window in view that clique is
+gone, but loops 1.0-1.9 m off stay on four (matches of structure 18-24 m away, their heading
+0.7-2.6 deg off), where the default lets one in (README, "The priors").
 
 The yaw-rate gyro carries the heading between AHRS samples, and a start heading known better
 than the bias lets the filter tell the two apart for as long as the gyro's random walk stays

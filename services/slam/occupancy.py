@@ -74,6 +74,7 @@ class DeformableOccupancy:
         # deform (the prior's keyframes carry no submaps of their own)
         self.base_log_odds = np.zeros(self.shape, np.float32)
         self.base_seen = np.zeros(self.shape, bool)
+        self._base_laid = False
         # what the messages so far add up to (percent, -1 unseen), and messages since a whole one
         self._published = np.full(self.shape, -1, np.int8)
         self._since_whole: int | None = None
@@ -82,7 +83,7 @@ class DeformableOccupancy:
         self._seen_box = (self.shape[0], 0, self.shape[1], 0)
 
     def set_base(self, grid: OccupancyGrid) -> None:
-        """Lay a recorded occupancy grid (percent, -1 unknown) under the submaps."""
+        """Lay a recorded occupancy grid (percent, -1 unknown) under the submaps, once."""
         occ = np.asarray(grid.occupancy)
         if abs(grid.resolution_m - self.res) > 1e-9:
             raise ValueError(f"prior occupancy resolution {grid.resolution_m} m differs from "
@@ -95,12 +96,15 @@ class DeformableOccupancy:
         seen = part >= 0
         p = np.clip(part.astype(np.float32) / 100.0, 0.01, 0.99)
         lo = np.where(seen, np.log(p / (1.0 - p)), 0.0).astype(np.float32)
-        self.base_log_odds[:] = 0.0
-        self.base_seen[:] = False
+        if self._base_laid:
+            raise ValueError("a prior's occupancy map is laid once, before the first keyframe")
+        self._base_laid = True
         self.base_log_odds[rows, cols] = lo
         self.base_seen[rows, cols] = seen
-        self.log_odds += self.base_log_odds
-        self.seen |= self.base_seen
+        # only the window: passes over the whole grid (4.6 M cells at 0.2 m on the marina),
+        # each touching fresh pages, took a tenth of an in-process mission's start-up
+        self.log_odds[rows, cols] += lo
+        self.seen[rows, cols] |= seen
         self._touch(0, self.shape[0], 0, self.shape[1])
 
     def _place(self, pose: tuple[float, float, float], free: np.ndarray, hits: np.ndarray,
