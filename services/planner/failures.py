@@ -18,7 +18,8 @@ class GoalOutsideMap(PlanningError):
 
 
 class GoalOccupied(PlanningError):
-    """The goal lies in an obstacle of the occupancy map or within its clearance."""
+    """The goal lies inside an obstacle of the occupancy map (one within its clearance is
+    approached: core.py)."""
 
     code = "goal_occupied"
 
