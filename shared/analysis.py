@@ -7,9 +7,10 @@ from __future__ import annotations
 
 import json
 import math
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 from pydantic import ValidationError
@@ -20,6 +21,9 @@ from vmnav.shared.config import VmnavConfig, config_from_json
 from vmnav.shared.errors import RecordingError
 from vmnav.shared.geometry import arc_lengths, polyline_length
 from vmnav.shared.recording import iter_envelopes, read_metadata
+
+if TYPE_CHECKING:
+    from vmnav.shared.bus import Envelope
 
 
 @dataclass
@@ -63,10 +67,15 @@ def recorded_config(path: Path) -> VmnavConfig | None:
             "with that version") from None
 
 
-def load_run(path: Path, allow_truncated: bool = False) -> RunData:
+def load_run(path: Path, allow_truncated: bool = False,
+             also: Callable[[Envelope], None] | None = None) -> RunData:
+    """The run's tracks and sensors; `also` sees every envelope on the way (a caller that needs
+    other topics reads the recording once, not twice)."""
     truth, est, est_cov, dvl, imu, sonar_t = [], [], [], [], [], []
     collided = False
     for env in iter_envelopes(path, allow_truncated):
+        if also is not None:
+            also(env)
         if env.topic == topics.SIM_TRUTH:
             tr = env.decode()
             truth.append((env.stamp_ns, tr.x_m, tr.y_m, tr.yaw_rad))

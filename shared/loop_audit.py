@@ -42,6 +42,7 @@ from collections import Counter
 from collections.abc import Callable
 from dataclasses import asdict, dataclass
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
 
@@ -50,7 +51,9 @@ from vmnav.shared.config import VmnavConfig
 from vmnav.shared.errors import RecordingError
 from vmnav.shared.geometry import wrap_angles
 from vmnav.shared.prior import load_prior
-from vmnav.shared.recording import iter_envelopes
+
+if TYPE_CHECKING:
+    from vmnav.shared.bus import Envelope
 
 
 def dead_reckoned_headings(run: analysis.RunData, cfg: VmnavConfig,
@@ -178,16 +181,19 @@ def audit(path: Path, allow_truncated: bool = False) -> LoopAudit:
     slam = cfg.slam
     graph = None
     scans: dict[int, np.ndarray] = {}
-    for env in iter_envelopes(path, allow_truncated):
+
+    def also(env: Envelope) -> None:  # what the audit needs besides the run's tracks
+        nonlocal graph
         if env.topic in graph_feed.TOPICS:
             graph = graph_feed.follow(graph, env)
         elif env.topic == topics.SLAM_SCAN:
             msg = env.decode()
             scans[msg.key] = np.asarray(msg.points_xy, dtype=float)
+
+    run = analysis.load_run(path, allow_truncated, also)
     if graph is None:
         raise RecordingError(f"{path} has no slam/graph: not a SLAM run (record an "
                              "exploration or a mission)")
-    run = analysis.load_run(path, allow_truncated)
     stamps = dict(zip(graph.keys, graph.stamps_ns, strict=True))
     # this run's keyframes start at the last one no odometry factor leads into (a mission's
     # first is tied to the launch pose; the prior's come before it, on the exploration's clock)
