@@ -287,6 +287,30 @@ def test_loop_audit_measures_each_accepted_loop_against_the_truth(laps_run):
     assert f"{len(loops)} loops" in table and "on true poses" in table
 
 
+def test_loop_audit_of_a_slam_rerun_takes_the_truth_from_its_source(laps_run, tmp_path):
+    # `vmnav rerun ... slam` records SLAM's output only: the audit reads the truth and the
+    # sensors from the source it names, and (the same SLAM) finds the source's own loops
+    import shutil
+
+    from vmnav.shared.loop_audit import audit
+
+    source = tmp_path / "laps.mcap"
+    shutil.copy(laps_run[0], source)
+    rerun = tmp_path / "rerun.mcap"
+    proc = run_cli("rerun", str(source), "slam", "--out", str(rerun))
+    assert proc.returncode == 0, proc.stderr
+    assert audit(rerun).rows == audit(laps_run[0]).rows
+    elsewhere = tmp_path / "elsewhere"
+    elsewhere.mkdir()
+    shutil.move(rerun, elsewhere / "rerun.mcap")
+    source.rename(tmp_path / "gone.mcap")
+    proc = run_cli("loops", str(elsewhere / "rerun.mcap"))
+    assert proc.returncode != 0 and "Traceback" not in proc.stderr
+    assert "holds no sim/truth" in proc.stderr and "laps.mcap" in proc.stderr
+    (tmp_path / "gone.mcap").rename(elsewhere / "laps.mcap")  # beside it: found there
+    assert audit(elsewhere / "rerun.mcap").rows == audit(laps_run[0]).rows
+
+
 def test_loop_audit_of_a_run_without_slam_is_a_clear_error(tmp_path):
     from .conftest import toy_run
 
