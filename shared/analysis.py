@@ -67,10 +67,37 @@ def recorded_config(path: Path) -> VmnavConfig | None:
             "with that version") from None
 
 
+def source_recording(path: Path) -> tuple[str | None, Path | None]:
+    """(the source recording a derived one names, `vmnav rerun`'s for instance; where it is:
+    at that path (absolute since derived files record it so; older ones relative to where
+    the command ran) or beside `path`, None when neither)."""
+    named = read_metadata(path).get("vmnav.source", {}).get("file") or None
+    if named is None:
+        return None, None
+    found = next((p for p in (Path(named), path.parent / Path(named).name) if p.is_file()),
+                 None)
+    return named, found
+
+
 def load_run(path: Path, allow_truncated: bool = False,
              also: Callable[[Envelope], None] | None = None) -> RunData:
     """The run's tracks and sensors; `also` sees every envelope on the way (a caller that needs
-    other topics reads the recording once, not twice)."""
+    other topics reads the recording once, not twice). A derived recording that holds no
+    truth (`vmnav rerun FILE slam` records SLAM's topics only) takes the truth and the sensors
+    from its source when that is at hand (`source_recording`): what the re-run was fed. Its
+    own estimate and config stay its own."""
+    run = _read_run(path, allow_truncated, also)
+    if not len(run.truth.stamps_ns):
+        _, found = source_recording(path)
+        if found is not None:
+            src = _read_run(found, allow_truncated, None)
+            run = RunData(run.config, src.truth, run.estimate, src.dvl, src.imu,
+                          src.sonar_poses, src.collided, run.estimate_cov)
+    return run
+
+
+def _read_run(path: Path, allow_truncated: bool,
+              also: Callable[[Envelope], None] | None) -> RunData:
     truth, est, est_cov, dvl, imu, sonar_t = [], [], [], [], [], []
     collided = False
     for env in iter_envelopes(path, allow_truncated):

@@ -37,7 +37,6 @@ with where the vehicle truly was.
 
 from __future__ import annotations
 
-import dataclasses
 import math
 from collections import Counter
 from collections.abc import Callable
@@ -52,7 +51,6 @@ from vmnav.shared.config import VmnavConfig
 from vmnav.shared.errors import RecordingError
 from vmnav.shared.geometry import wrap_angles
 from vmnav.shared.prior import load_prior
-from vmnav.shared.recording import read_metadata
 
 if TYPE_CHECKING:
     from vmnav.shared.bus import Envelope
@@ -196,8 +194,14 @@ def audit(path: Path, allow_truncated: bool = False) -> LoopAudit:
     if graph is None:
         raise RecordingError(f"{path} has no slam/graph: not a SLAM run (record an "
                              "exploration or a mission)")
-    if not len(run.truth.stamps_ns):
-        run = _source_run(path, cfg, allow_truncated)
+    if not len(run.truth.stamps_ns):  # nor its source's (`analysis.load_run`)
+        named, _ = analysis.source_recording(path)
+        if named is None:
+            raise RecordingError(f"{path} holds no sim/truth to audit its loops against, and "
+                                 "names no source recording that does")
+        raise RecordingError(f"{path} holds no sim/truth; its source {named}, which does, is "
+                             "not at hand (run vmnav loops where that path leads, or put the "
+                             "source beside this file)")
     stamps = dict(zip(graph.keys, graph.stamps_ns, strict=True))
     # this run's keyframes start at the last one no odometry factor leads into (a mission's
     # first is tied to the launch pose; the prior's come before it, on the exploration's clock)
@@ -269,24 +273,6 @@ def audit(path: Path, allow_truncated: bool = False) -> LoopAudit:
                         ) if first_own > 0 else None
     return LoopAudit(rows, prior_loops, unaudited,
                      cfg.mission.prior if first_own > 0 else None, views)
-
-
-def _source_run(path: Path, cfg: VmnavConfig, allow_truncated: bool) -> analysis.RunData:
-    """The truth and sensors of a recording that holds SLAM's output only (`vmnav rerun ...
-    slam`): its source's, which the re-run SLAM was fed, with the re-run's own config."""
-    source = read_metadata(path).get("vmnav.source", {}).get("file")
-    if not source:
-        raise RecordingError(f"{path} holds no sim/truth to audit its loops against, and "
-                             "names no source recording that does")
-    # where it was (absolute since derived files record it so; older ones relative to where
-    # the command ran), or beside this file
-    found = next((p for p in (Path(source), path.parent / Path(source).name) if p.is_file()),
-                 None)
-    if found is None:
-        raise RecordingError(f"{path} holds no sim/truth; its source {source}, which does, is "
-                             "not at hand (run vmnav loops where that path leads, or put the "
-                             "source beside this file)")
-    return dataclasses.replace(analysis.load_run(found, allow_truncated), config=cfg)
 
 
 def _prior_recording(cfg: VmnavConfig) -> tuple[analysis.RunData, dict[int, np.ndarray]] | None:

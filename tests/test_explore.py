@@ -287,9 +287,10 @@ def test_loop_audit_measures_each_accepted_loop_against_the_truth(laps_run):
     assert f"{len(loops)} loops" in table and "on true poses" in table
 
 
-def test_loop_audit_of_a_slam_rerun_takes_the_truth_from_its_source(laps_run, tmp_path):
-    # `vmnav rerun ... slam` records SLAM's output only: the audit reads the truth and the
-    # sensors from the source it names, and (the same SLAM) finds the source's own loops
+def test_a_slam_rerun_is_audited_and_drawn_with_the_truth_of_its_source(laps_run, tmp_path):
+    # `vmnav rerun ... slam` records SLAM's output only: the audit, the SLAM report and the
+    # plot read the truth and the sensors from the source it names, and (the same SLAM) find
+    # the source's own loops and figures
     import shutil
 
     from vmnav.shared.loop_audit import audit
@@ -300,13 +301,17 @@ def test_loop_audit_of_a_slam_rerun_takes_the_truth_from_its_source(laps_run, tm
     proc = run_cli("rerun", str(source), "slam", "--out", str(rerun))
     assert proc.returncode == 0, proc.stderr
     assert audit(rerun).rows == audit(laps_run[0]).rows
+    assert slam_report(rerun) == slam_report(laps_run[0])  # the SLAM figures too
+    proc = run_cli("plot", str(rerun), "--out", str(tmp_path / "rerun.png"))
+    assert proc.returncode == 0 and (tmp_path / "rerun.png").stat().st_size > 0, proc.stderr
     elsewhere = tmp_path / "elsewhere"
     elsewhere.mkdir()
     shutil.move(rerun, elsewhere / "rerun.mcap")
     source.rename(tmp_path / "gone.mcap")
-    proc = run_cli("loops", str(elsewhere / "rerun.mcap"))
-    assert proc.returncode != 0 and "Traceback" not in proc.stderr
-    assert "holds no sim/truth" in proc.stderr and "laps.mcap" in proc.stderr
+    for command in ("loops", "plot"):
+        proc = run_cli(command, str(elsewhere / "rerun.mcap"))
+        assert proc.returncode != 0 and "Traceback" not in proc.stderr
+        assert "sim/truth" in proc.stderr and "laps.mcap" in proc.stderr, command
     (tmp_path / "gone.mcap").rename(elsewhere / "laps.mcap")  # beside it: found there
     assert audit(elsewhere / "rerun.mcap").rows == audit(laps_run[0]).rows
 
