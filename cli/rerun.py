@@ -5,7 +5,7 @@ the work is in shared/offline.py and shared/analysis.py."""
 from __future__ import annotations
 
 from pathlib import Path
-from typing import TYPE_CHECKING, Annotated
+from typing import TYPE_CHECKING, Annotated, Any
 
 import typer
 from rich.console import Console
@@ -77,6 +77,43 @@ def _swapped_factory(service: str, swaps: list[str]) -> tuple[str | None, Factor
     return pairs[0][1], load_factory(pairs[0][1])
 
 
+QUALITY = (("loops_accepted", "loops accepted", "{:.0f}"),
+           ("graph_rmse_m", "graph RMSE (m)", "{:.2f}"),
+           ("dead_reckoning_rmse_m", "dead reckoning RMSE (m)", "{:.2f}"),
+           ("graph_ate_m", "graph ATE (m)", "{:.2f}"),
+           ("worst_loop_error_m", "worst loop (m)", "{:.2f}"),
+           ("mean_nees", "NEES, graph", "{:.2f}"),
+           ("online_nees", "NEES, online", "{:.2f}"))
+
+
+def _slam_quality(file: Path, out_file: Path) -> dict[str, Any] | None:
+    """SLAM's figures against the truth (`slam_report`), the recorded run's and the re-run's
+    (which reads the truth from its source), for a run without a prior (an exploration: a
+    mission's graph holds the prior's keyframes, on another run's clock). None for a mission,
+    or when the recording holds no truth or no SLAM run to compare with."""
+    from vmnav.shared import topics
+    from vmnav.shared.analysis import recorded_config, slam_report
+    from vmnav.shared.recording import inspect
+
+    cfg = recorded_config(file)
+    if cfg is None or cfg.mission.prior is not None:
+        return None
+    if topics.SIM_TRUTH not in {c.topic for c in inspect(file).channels}:
+        return None
+    try:
+        return {"recorded": slam_report(file), "rerun": slam_report(out_file)}
+    except ValueError:  # no slam/graph on one side: nothing to compare
+        return None
+
+
+def _quality_table(quality: dict[str, Any]) -> Table:
+    table = Table("SLAM against the truth", "recorded", "re-run")
+    for key, label, fmt in QUALITY:
+        a, b = (getattr(quality[k], key) for k in ("recorded", "rerun"))
+        table.add_row(label, fmt.format(a), fmt.format(b))
+    return table
+
+
 def _table(report: RerunReport) -> Table:
     table = Table("topic", "recorded", "re-run", "identical", "differ", "first difference")
     for t in report.topics:
@@ -136,13 +173,18 @@ def rerun(
         f"differ from the recording's, first on {first[0]} at {first[1].stamp_ns / 1e9:.1f} s")
     console.print(f"{service} re-run ({factory_name}): outputs {where}; written to {out_file}",
                   highlight=False, soft_wrap=True)
+    quality = _slam_quality(file, out_file) if service == "slam" else None
+    if quality is not None:
+        (console if json_out else out).print(_quality_table(quality))
     if json_out:
         _print_json({"recording": str(file), "factory": factory_name,
                      "config": str(config) if config else None, "out": str(out_file),
                      **report.to_json(),
                      "first_difference": None if first is None else {
                          "topic": first[0], "t_s": first[1].stamp_ns / 1e9,
-                         "what": first[1].what}})
+                         "what": first[1].what},
+                     **({"slam": {k: r.to_json() for k, r in quality.items()}}
+                        if quality is not None else {})})
     if expect_identical and not report.identical:
         assert first is not None
         console.print(f"[bold red]error:[/] the re-run of {service} differs from the recording "

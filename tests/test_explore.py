@@ -298,10 +298,14 @@ def test_a_slam_rerun_is_audited_and_drawn_with_the_truth_of_its_source(laps_run
     source = tmp_path / "laps.mcap"
     shutil.copy(laps_run[0], source)
     rerun = tmp_path / "rerun.mcap"
-    proc = run_cli("rerun", str(source), "slam", "--out", str(rerun))
+    proc = run_cli("rerun", str(source), "slam", "--out", str(rerun), "--json")
     assert proc.returncode == 0, proc.stderr
     assert audit(rerun).rows == audit(laps_run[0]).rows
     assert slam_report(rerun) == slam_report(laps_run[0])  # the SLAM figures too
+    # ... which the rerun prints beside the recorded run's
+    quality = json.loads(proc.stdout)["slam"]
+    assert quality["recorded"] == quality["rerun"] == slam_report(laps_run[0]).to_json()
+    assert quality["rerun"]["loops_accepted"] >= 3
     proc = run_cli("plot", str(rerun), "--out", str(tmp_path / "rerun.png"))
     assert proc.returncode == 0 and (tmp_path / "rerun.png").stat().st_size > 0, proc.stderr
     elsewhere = tmp_path / "elsewhere"
