@@ -147,7 +147,6 @@ class Planner:
         self.replans = 0
         self.finished = False
         self._fresh_map = False
-        self._goal_within_clearance = False  # the last replan's: see _options
 
     def set_goal(self, goal: Goal) -> None:
         """Plan to `goal` from now on: what the planner held for a goal before (the path it
@@ -275,14 +274,14 @@ class Planner:
                                  "(planner.max_replans)")
         watch = Stopwatch()
         with watch.time("replan"):
-            options = self._options(watch)
+            options, within = self._options(watch)
             beliefs = Beliefs(self.costmap, self.graph, self.occupancy)
             with watch.time("utility"):
                 scored = self.strategy.score([o.path for o in options], beliefs)
         best = choose(scored)
         chosen = options[best]
         self.current = Current(np.array(chosen.action.xy), chosen.followed, chosen.final,
-                               self._goal_within_clearance)
+                               within)
         if chosen.action.kind == "pr":
             self.visited.append(np.array(chosen.action.xy))
         self.replans += 1
@@ -300,9 +299,10 @@ class Planner:
             trigger=trigger)))
         out += watch.envelopes(topics.timing(self.name), t_ns)
 
-    def _options(self, watch: Stopwatch) -> list[Option]:
+    def _options(self, watch: Stopwatch) -> tuple[list[Option], bool]:
         """The replan's candidates: the shortest-distance actions along the A* path to the
-        goal, then the place-revisiting ones that the roadmap reaches."""
+        goal, then the place-revisiting ones that the roadmap reaches; and whether they end at
+        a goal within the clearance of a wall."""
         cfg = self.cfg
         assert self.pose is not None and self.goal is not None and self.roadmap is not None
         here = np.array([self.pose.x_m, self.pose.y_m])
@@ -319,7 +319,7 @@ class Planner:
         # Last, a goal that lies within the clearance of a wall (the map as the vehicle sees it
         # now, e.g. a wall mapped where drift put it): the path's last metres need only miss
         # obstacles, as its first do (`ClearanceMap.segment_free`).
-        self._goal_within_clearance = sd is None
+        within = sd is None
         if sd is None:
             with watch.time("astar"):
                 sd = self.roadmap.shortest(here, goal, p_clearance=False, q_clearance=False)
@@ -337,13 +337,13 @@ class Planner:
             w = np.array(a.xy)
             with watch.time("astar"):
                 first = self.roadmap.shortest(here, w, p_clearance=False)
-                rest = (self.roadmap.shortest(w, goal, q_clearance=not self._goal_within_clearance)
+                rest = (self.roadmap.shortest(w, goal, q_clearance=not within)
                         if first is not None else None)
             if first is None or rest is None:
                 continue
             options.append(Option(a, np.vstack([first.points, rest.points[1:]]), first.points,
                                   False))
-        return options
+        return options, within
 
     @property
     def widest_clearance_m(self) -> float:
