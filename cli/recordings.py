@@ -38,7 +38,7 @@ def plot(
     (DVL + IMU), and the SLAM estimate with its loop closures when present."""
     from vmnav.cli.paths import Output, guard_input
     from vmnav.cli.plots import plot_run
-    from vmnav.shared.analysis import load_run, source_recording
+    from vmnav.shared.analysis import load_run, no_truth_reason
     from vmnav.shared.errors import RecordingError
     from vmnav.shared.recording import inspect as inspect_recording
     from vmnav.shared.world import load_world
@@ -48,12 +48,10 @@ def plot(
     guard_input(file, outputs)
     claim_outputs(outputs, force)
     run = load_run(file, allow_truncated)
-    if run.config is None or len(run.truth.xy) == 0:
-        named, _ = source_recording(file)
-        where = (f" (its source {named}, which would have, is not at hand: plot it where that "
-                 "path leads, or put the source beside it)") if named else ""
-        raise RecordingError(f"{file}: no vmnav config or no sim/truth in it: nothing to "
-                             f"draw{where}")
+    if run.config is None:
+        raise RecordingError(f"{file}: no vmnav config in it: nothing to draw")
+    if len(run.truth.xy) == 0:
+        raise RecordingError(no_truth_reason(file) + ": nothing to draw")
     png = plot_run(run, load_world(run.config.mission.world), outputs[0].path,
                    _loop_closures(file, allow_truncated))
     console.print(f"wrote {png}")

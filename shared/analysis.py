@@ -79,6 +79,16 @@ def source_recording(path: Path) -> tuple[str | None, Path | None]:
     return named, found
 
 
+def no_truth_reason(path: Path) -> str:
+    """Why `path` reads without a truth, for an error message: it names no source, or the one
+    it names is not at hand."""
+    named, _ = source_recording(path)
+    if named is None:
+        return f"{path} holds no sim/truth, and names no source recording that does"
+    return (f"{path} holds no sim/truth; its source {named}, which does, is not at hand (run "
+            "the command where that path leads, or put the source beside this file)")
+
+
 def load_run(path: Path, allow_truncated: bool = False,
              also: Callable[[Envelope], None] | None = None) -> RunData:
     """The run's tracks and sensors; `also` sees every envelope on the way (a caller that needs
@@ -230,9 +240,14 @@ def slam_report(path: Path, allow_truncated: bool = False) -> SlamReport:
     """SLAM against the truth of its own recording (the quality figures of the SLAM issue)."""
     from vmnav.shared import graph_feed
 
-    run = load_run(path, allow_truncated)
-    found = graph_feed.last(iter_envelopes(path, allow_truncated))
-    graph = found[0] if found else None
+    graph = None
+
+    def follow(env: Envelope) -> None:
+        nonlocal graph
+        if env.topic in graph_feed.TOPICS:
+            graph = graph_feed.follow(graph, env)
+
+    run = load_run(path, allow_truncated, follow)  # one read for the tracks and the graph
     if graph is None or run.estimate is None:
         raise ValueError(f"{path} has no slam/graph: not a SLAM run")
     est = run.estimate

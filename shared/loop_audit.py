@@ -195,13 +195,7 @@ def audit(path: Path, allow_truncated: bool = False) -> LoopAudit:
         raise RecordingError(f"{path} has no slam/graph: not a SLAM run (record an "
                              "exploration or a mission)")
     if not len(run.truth.stamps_ns):  # nor its source's (`analysis.load_run`)
-        named, _ = analysis.source_recording(path)
-        if named is None:
-            raise RecordingError(f"{path} holds no sim/truth to audit its loops against, and "
-                                 "names no source recording that does")
-        raise RecordingError(f"{path} holds no sim/truth; its source {named}, which does, is "
-                             "not at hand (run vmnav loops where that path leads, or put the "
-                             "source beside this file)")
+        raise RecordingError(analysis.no_truth_reason(path) + ": no truth to audit loops against")
     stamps = dict(zip(graph.keys, graph.stamps_ns, strict=True))
     # this run's keyframes start at the last one no odometry factor leads into (a mission's
     # first is tied to the launch pose; the prior's come before it, on the exploration's clock)
