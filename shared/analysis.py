@@ -358,22 +358,19 @@ class MissionTrace:
 
 def mission_trace(path: Path, allow_truncated: bool = False,
                   run: RunData | None = None) -> MissionTrace:
-    """The estimate against the truth; `run`: the recording's `load_run`, when already read."""
+    """The estimate against the truth; `run`: the recording's `load_run`, when already read
+    (its estimate is the recording's slam/pose, so nothing is read again)."""
     run = run or load_run(path, allow_truncated)
-    stamps, est, cov = [], [], []
-    for env in iter_envelopes(path, allow_truncated):
-        if env.topic == topics.SLAM_POSE:
-            m = json.loads(env.payload)
-            stamps.append(env.stamp_ns)
-            est.append((m["x_m"], m["y_m"], m["yaw_rad"]))
-            cov.append(m["covariance"])
-    s = np.array(stamps, dtype=np.int64)
+    if run.estimate is None:
+        s, est, cov = np.zeros(0, dtype=np.int64), np.zeros((0, 3)), np.zeros((0, 3, 3))
+    else:
+        s = run.estimate.stamps_ns
+        est = np.column_stack([run.estimate.xy, run.estimate.yaw])
+        cov = run.estimate_cov
     truth = truth_pose_at(run, s) if len(s) else np.zeros((0, 3))
     along = arc_lengths(run.truth.xy)
     idx = np.clip(np.searchsorted(run.truth.stamps_ns, s), 0, max(len(along) - 1, 0))
-    return MissionTrace(s, along[idx] if len(along) else np.zeros(len(s)),
-                        np.array(est, dtype=float).reshape(-1, 3),
-                        np.array(cov, dtype=float).reshape(-1, 3, 3), truth)
+    return MissionTrace(s, along[idx] if len(along) else np.zeros(len(s)), est, cov, truth)
 
 
 @dataclass
@@ -394,17 +391,23 @@ class MissionReport:
         return _json_figures(self.__dict__)
 
 
-def mission_report(path: Path, allow_truncated: bool = False, run: RunData | None = None,
-                   trace: MissionTrace | None = None) -> MissionReport:
-    """The mission's summary figures; `run` and `trace`, when already read, are not read again."""
+def mission_report(path: Path, allow_truncated: bool = False) -> MissionReport:
+    """The mission's summary figures."""
+    return read_mission(path, allow_truncated)[2]
+
+
+def read_mission(path: Path, allow_truncated: bool = False
+                 ) -> tuple[RunData, MissionTrace, MissionReport]:
+    """A mission recording's tracks (`load_run`), its estimate against the truth and its
+    summary figures, from one read of the file."""
     from vmnav.shared import graph_feed
 
-    run = run or load_run(path, allow_truncated)
-    trace = trace or mission_trace(path, allow_truncated, run)
     replans = revisits = 0
     timing: dict[str, list[float]] = {"utility": [], "astar": []}
     graph, first_key = None, None
-    for env in iter_envelopes(path, allow_truncated):
+
+    def follow(env: Envelope) -> None:
+        nonlocal replans, revisits, graph, first_key
         if env.topic == topics.PATH:
             m = json.loads(env.payload)
             if m["kind"] != "none":
@@ -418,12 +421,15 @@ def mission_report(path: Path, allow_truncated: bool = False, run: RunData | Non
             graph = graph_feed.follow(graph, env)
             if first_key is None and graph is not None:
                 first_key = graph.keys[-1]  # the first graph ends with the mission's first keyframe
+
+    run = load_run(path, allow_truncated, follow)
+    trace = mission_trace(path, allow_truncated, run)
     # loops this mission closed: to keyframes of its own or of the prior
     loops = 0 if graph is None else sum(f.kind == "loop" and max(f.keys) > first_key
                                         for f in graph.factors)
     u, e = trace.uncertainty, trace.error_m
     nan = float("nan")
-    return MissionReport(
+    report = MissionReport(
         distance_m=run.truth.length_m,
         uncertainty_mean=float(u.mean()) if len(u) else nan,
         uncertainty_max=float(u.max()) if len(u) else nan,
@@ -434,6 +440,7 @@ def mission_report(path: Path, allow_truncated: bool = False, run: RunData | Non
         utility_ms_mean=float(np.mean(timing["utility"])) if timing["utility"] else nan,
         astar_ms_mean=float(np.mean(timing["astar"])) if timing["astar"] else nan,
         loops_accepted=loops)
+    return run, trace, report
 
 
 def well_localised(logdet: np.ndarray, prior_sigma_m: float) -> tuple[int, float]:

@@ -17,9 +17,7 @@ from vmnav.shared.analysis import (
     MissionReport,
     MissionTrace,
     SlamReport,
-    load_run,
-    mission_report,
-    mission_trace,
+    read_mission,
     slam_report,
 )
 from vmnav.shared.config import VmnavConfig, load_config
@@ -98,9 +96,7 @@ def run_mission(env: str, goal: int, planner: str, seed: int, prior: Path, runne
     wall = time.perf_counter() - wall0
     if not spawn:
         return MissionOutcome(result, wall, None)
-    run = load_run(record)
-    trace = mission_trace(record, run=run)
-    report = mission_report(record, run=run, trace=trace)
+    _, trace, report = read_mission(record)  # one read of the recording
     status = result.status
     state = status.state if status else "none"
     png = draw(record, trace) if draw else None
