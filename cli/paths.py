@@ -91,6 +91,7 @@ def derived_metadata(source: Path, kind: str, config_json: str | None,
 
     from vmnav.shared.recording import read_metadata
     from vmnav.shared.runs import git_revision, package_versions
+    from vmnav.shared.world import WORLD_RECORD
 
     src = read_metadata(source)
     src_run = src.get("vmnav.run", {})
@@ -105,4 +106,6 @@ def derived_metadata(source: Path, kind: str, config_json: str | None,
     }
     if config_json is not None:
         meta["vmnav.config"] = {"json": config_json}
+    if WORLD_RECORD in src:  # the world it was made on travels with it
+        meta[WORLD_RECORD] = src[WORLD_RECORD]
     return meta

@@ -21,6 +21,7 @@ from vmnav.shared.config import VmnavConfig, config_from_json
 from vmnav.shared.errors import RecordingError
 from vmnav.shared.geometry import arc_lengths, polyline_length
 from vmnav.shared.recording import iter_envelopes, read_metadata
+from vmnav.shared.world import WORLD_RECORD, recorded_world
 
 if TYPE_CHECKING:
     from vmnav.shared.bus import Envelope
@@ -53,11 +54,12 @@ def recorded_config(path: Path) -> VmnavConfig | None:
     """The config recorded in `path`, None when it holds none. A config this version of vmnav
     cannot read (one written by another version: a field it does not know, or lacks) is a
     RecordingError that names the field."""
-    meta = read_metadata(path).get("vmnav.config")
+    records = read_metadata(path)
+    meta = records.get("vmnav.config")
     if not meta:
         return None
     try:
-        return config_from_json(meta["json"])
+        cfg = config_from_json(meta["json"])
     except ValidationError as exc:
         first = exc.errors()[0]
         where = ".".join(str(p) for p in first["loc"])
@@ -65,6 +67,9 @@ def recorded_config(path: Path) -> VmnavConfig | None:
             f"{path} was recorded with a config this vmnav cannot read ({where}: "
             f"{first['msg'].lower()}): it was written by another version of vmnav; read it "
             "with that version") from None
+    # the world it was made on, wherever its file is now (`world.recorded_world`)
+    world = recorded_world(cfg.mission.world, records.get(WORLD_RECORD))
+    return cfg if world == cfg.mission.world else cfg.with_overrides(mission={"world": world})
 
 
 def source_recording(path: Path) -> tuple[str | None, Path | None]:

@@ -16,6 +16,7 @@ from vmnav.shared.errors import ConfigError
 from vmnav.shared.lockstep import RunResult, TickCallback, run_inproc
 from vmnav.shared.swaps import SWAPS_RECORD, check_names, check_swaps, swap_record
 from vmnav.shared.wiring import RunContext
+from vmnav.shared.world import WORLD_RECORD, world_record
 
 RUNNERS = ("zenoh", "inproc")
 _PACKAGES = ("eclipse-zenoh", "mcap", "protobuf", "numpy", "scipy", "pydantic", "gtsam",
@@ -51,6 +52,9 @@ def git_revision() -> str:
         return "unknown"
 
 
+WORLDLESS_GRAPHS = ("toy", "bench")  # the toy plants: no vehicle, no world to record
+
+
 def run_metadata(
     config: VmnavConfig, runner: str, graph: str, run_id: str, command: str | None = None
 ) -> dict[str, dict[str, str]]:
@@ -67,6 +71,7 @@ def run_metadata(
         "vmnav.config": {"json": config.to_json()},
         "vmnav.versions": package_versions(),
         "vmnav.git": {"revision": git_revision()},
+        **({} if graph in WORLDLESS_GRAPHS else {WORLD_RECORD: world_record(config.mission.world)}),
     }
 
 

@@ -215,9 +215,8 @@ def builtin_worlds() -> list[str]:
     return sorted(p.stem for p in WORLDS_DIR.glob("*.toml"))
 
 
-@cache
-def load_world(name_or_path: str) -> World:
-    """A built-in world by name (`marina`), or a world file by path."""
+def world_path(name_or_path: str) -> Path:
+    """The file of a built-in world by name (`marina`), or a world file by path."""
     path = Path(name_or_path)
     if path.suffix != ".toml":
         path = WORLDS_DIR / f"{name_or_path}.toml"
@@ -226,6 +225,52 @@ def load_world(name_or_path: str) -> World:
                              f"{', '.join(builtin_worlds())} (or give a .toml file)")
     if not path.is_file():
         raise WorldError(f"world file {path} does not exist")
+    return path
+
+
+# A run's recording carries its world (`WORLD_RECORD` metadata: the value the config names and
+# the file's text), so that a recording made on a world file of one's own re-runs, replans and
+# draws where that file is not, or has changed since.
+WORLD_RECORD = "vmnav.world"
+
+
+def world_record(name_or_path: str) -> dict[str, str]:
+    """The metadata record of the world `name_or_path` names: the value as given and the text."""
+    return {"given": name_or_path, "toml": world_path(name_or_path).read_text()}
+
+
+def recorded_world(given: str, record: dict[str, str] | None) -> str:
+    """A value for `mission.world` that loads the world a recording was made on: `given` (the
+    recorded config's) while it still leads to the recorded text; else a copy of that text
+    in this user's cache (`<tmp>/vmnav-worlds-<uid>/<digest>/<the file's name>`). A recording
+    without the record (older than it) keeps `given`."""
+    import hashlib
+    import os
+    import tempfile
+
+    if not record or "toml" not in record:
+        return given
+    text = record["toml"]
+    try:
+        if world_path(given).read_text() == text:
+            return given
+    except (WorldError, OSError):
+        pass
+    digest = hashlib.sha256(text.encode()).hexdigest()[:16]
+    name = Path(given).name if Path(given).suffix == ".toml" else f"{given}.toml"
+    copy = Path(tempfile.gettempdir()) / f"vmnav-worlds-{os.getuid()}" / digest / name
+    if not (copy.is_file() and copy.read_text() == text):
+        copy.parent.mkdir(parents=True, exist_ok=True)
+        tmp = copy.with_suffix(f".{os.getpid()}.tmp")
+        tmp.write_text(text)
+        tmp.replace(copy)  # whole or not at all, for processes reading it at once
+    return str(copy)
+
+
+@cache
+def load_world(name_or_path: str) -> World:
+    """A built-in world by name (`marina`), or a world file by path."""
+    path = world_path(name_or_path)
     text = path.read_text()
     try:
         data = tomllib.loads(text)

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import math
+import shutil
 from pathlib import Path
 
 import numpy as np
@@ -11,9 +12,11 @@ import pytest
 from shapely.geometry import LineString, Point
 from shapely.ops import unary_union
 
+from vmnav.shared.analysis import recorded_config
 from vmnav.shared.config import load_config
+from vmnav.shared.recording import read_metadata
 from vmnav.shared.tradeoff import TradeoffError, tradeoffs
-from vmnav.shared.world import WorldError, builtin_worlds, load_world
+from vmnav.shared.world import WORLD_RECORD, WorldError, builtin_worlds, load_world
 
 from .conftest import run_cli
 
@@ -264,3 +267,35 @@ def test_drive_errors_are_one_line(tmp_path):
     assert proc.returncode == 2 and "truth or slam" in proc.stderr
     proc = run_cli("plot", str(tmp_path / "missing.mcap"))
     assert proc.returncode == 1 and "no such file" in proc.stderr
+
+
+def test_a_recording_carries_its_world_file_and_reads_where_the_file_is_not(tmp_path,
+                                                                            monkeypatch):
+    # a drive on a world file of one's own, named relative to where it ran; then the file
+    # changes (a structure moved) and the recording goes elsewhere: read, re-run and drawn,
+    # it is the recorded world that counts
+    made, later = tmp_path / "made", tmp_path / "later"
+    made.mkdir()
+    later.mkdir()
+    text = POOL.read_text()
+    (made / "pool.toml").write_text(text)
+    run_cli("drive", "pool.toml", "--runner", "inproc", "--max-sim-time", "15",
+            "--record", "d.mcap", cwd=made, timeout=300, check=True)
+    record = later / "d.mcap"
+    shutil.move(made / "d.mcap", record)
+    meta = read_metadata(record)  # the world as the command named it, and its text
+    assert meta[WORLD_RECORD] == {"given": "pool.toml", "toml": text}
+    moved = text.replace("[[0, 45], [80, 45], [80, 50], [0, 50]]",
+                         "[[0, 40], [80, 40], [80, 50], [0, 50]]")
+    assert moved != text
+    (made / "pool.toml").write_text(moved)  # what the recording's config names, now changed
+    monkeypatch.chdir(made)
+    assert load_world("pool.toml").structures[0].points[0] == (0.0, 40.0)
+    world = load_world(recorded_config(record).mission.world)
+    assert world.structures[0].points[0] == (0.0, 45.0)
+    rerun = run_cli("rerun", str(record), "control", "--expect-identical", cwd=made,
+                    timeout=300)
+    assert rerun.returncode == 0, rerun.stdout + rerun.stderr
+    (made / "pool.toml").unlink()
+    plot = run_cli("plot", "d.mcap", "--out", "d.png", cwd=later, check=True)
+    assert (later / "d.png").stat().st_size > 10_000, plot.stderr
