@@ -267,11 +267,18 @@ def recorded_world(given: str, record: dict[str, str] | None) -> str:
     return str(copy)
 
 
-@cache
 def load_world(name_or_path: str) -> World:
-    """A built-in world by name (`marina`), or a world file by path."""
+    """A built-in world by name (`marina`), or a world file by path (read again once the file
+    has changed, and a relative path as it leads from the working directory of the moment)."""
     path = world_path(name_or_path)
-    text = path.read_text()
+    return _load_world_file(str(path.resolve()), path.stat().st_mtime_ns, str(path))
+
+
+@cache
+def _load_world_file(resolved: str, mtime_ns: int, shown: str) -> World:
+    """The world in file `resolved` (as it was at `mtime_ns`), named `shown` in errors."""
+    path = Path(shown)
+    text = Path(resolved).read_text()
     try:
         data = tomllib.loads(text)
     except tomllib.TOMLDecodeError as exc:
