@@ -5,15 +5,17 @@ along the one direction they fix."""
 from __future__ import annotations
 
 import math
+from pathlib import Path
 
 import gtsam
 import numpy as np
 import pytest
 
-from vmnav.services.slam import registration
+from vmnav.services.slam import loops, registration
 from vmnav.services.slam.loops import LoopCloser, LoopParams
 from vmnav.shared.config import load_config
 
+FIXTURES = Path(__file__).parent / "fixtures"
 WALL = np.column_stack([np.linspace(0, 20, 200), np.full(200, 5.0)])
 CORNER = np.vstack([WALL, np.column_stack([np.full(100, 20.0), np.linspace(5, 15, 100)])])
 
@@ -343,3 +345,38 @@ def test_a_trestle_revisited_within_the_search_closes_right_loops():
     assert _worst_error(view, closer) < 1.0
     narrow = _run(view, _params(loop_rival_max_m=15.0, loop_rival_in_view=True), range(n, 2 * n))
     assert _worst_error(view, narrow) > 3.0
+
+
+
+# -- a moored ferry's hull seen from 23 m off: one loop of a held-out world, as SLAM matched it
+
+
+def test_a_wall_seen_from_afar_is_measured_across_itself_wherever_icp_slid_along_it():
+    # keyframe 291 of a ferry terminal's exploration against keyframe 17 a lap before: the
+    # source and target in their frames, the match (ICP slid 10.5 m along the hull's side
+    # from the estimate, whose offset across it is 2.9 m off) and the truth
+    d = np.load(FIXTURES / "hull-loop.npz")
+    source, target = d["source"].astype(float), d["target"].astype(float)
+    match, estimate, truth = (tuple(map(float, d[k])) for k in ("match", "estimate", "truth"))
+    slam = load_config().slam
+    p = LoopParams.from_config(slam)
+    normals = registration.line_normals(target, slam.normal_neighbors)
+    tree = registration.cKDTree(target)
+    weight = p.point_sigma_m**2 * p.covariance_inflation / p.heading_sigma_rad**2
+    info = registration.constrained_directions(source, target, match, p.icp_max_distance_m,
+                                               normals, tree, p.degenerate_ratio,
+                                               heading_weight=weight)
+    assert len(info) == 1  # the side alone: one direction
+    across = registration.wall_direction(source, target, match, p.icp_max_distance_m, normals,
+                                         tree, info, math.radians(30))
+    tilt = math.degrees(math.acos(min(1.0, abs(info[0] @ across[0]))))
+    # with the heading marginalised, the information's direction is tilted by the normals'
+    # noise; with it held, it lies across the hull (y in the target's frame) to 3 deg
+    assert tilt > 8.0
+    assert abs(across[0][1]) > math.cos(math.radians(3.0))
+    # kept from the estimate along the free direction, the loop's offset across the side is
+    # the match's (0.3 m off) along the side's normal, and metres off along the tilted one
+    right = loops.one_direction_position(match[:2], estimate[:2], across)
+    tilted = loops.one_direction_position(match[:2], estimate[:2], info)
+    assert abs(right[1] - truth[1]) < 1.0
+    assert abs(tilted[1] - truth[1]) > 2.5

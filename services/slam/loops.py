@@ -27,7 +27,8 @@ Verification of a match (source: the new keyframe and `source_keyframes` before 
    `min_same_side` of the matched points seen from the same side of their surface by both
    sensors (one face of a pier laid on the other fits, but cannot have been seen so);
 3. the directions the match fixes (`registration.constrained_directions`): a straight wall fixes
-   the offset across it and the heading, not the position along it;
+   the offset across it and the heading, not the position along it (the tests below judge
+   along this direction);
 4. repeatability: ICP restarted `restart_m` away must come back to the match, measured along the
    fixed directions only (`registration.restart_ends`, `returns_to`); with `restart_rad` > 0,
    also from the match turned by +-`restart_rad` with no heading prior
@@ -43,13 +44,16 @@ Verification of a match (source: the new keyframe and `source_keyframes` before 
    source hangs off the end of the target's view;
 6. the loop factor: the match's covariance (inflated, plus the ICP noise floor) along the fixed
    directions; along a free one the measurement is the estimate's own and its sigma is
-   `free_sigma_m`, so the factor says nothing there.
+   `free_sigma_m`, so the factor says nothing there. A match of one wall measures across the
+   wall itself (`registration.wall_direction`): the direction of step 3 is tilted by the
+   normals' noise, and the estimate's offset kept along a tilted free direction would move the
+   factor across the wall.
 """
 
 from __future__ import annotations
 
 import math
-from collections.abc import Generator
+from collections.abc import Generator, Sequence
 from dataclasses import dataclass
 from typing import Protocol
 
@@ -177,6 +181,15 @@ def to_tangent(cov_params: np.ndarray, theta: float) -> np.ndarray:
     c, s = math.cos(theta), math.sin(theta)
     A = np.array([[c, s, 0.0], [-s, c, 0.0], [0.0, 0.0, 1.0]])
     return A @ cov_params @ A.T
+
+
+def one_direction_position(match_xy: Sequence[float], estimate_xy: Sequence[float],
+                           fixed: np.ndarray) -> np.ndarray:
+    """The loop's position for a match that fixes one direction (`fixed`, a unit row): the
+    match's offset along it, the estimate's across it (the direction the match leaves free)."""
+    u = np.asarray(fixed, dtype=float).reshape(2)
+    m, e = np.asarray(match_xy, dtype=float), np.asarray(estimate_xy, dtype=float)
+    return e + ((m - e) @ u) * u
 
 
 class LoopCloser:
@@ -377,9 +390,23 @@ class LoopCloser:
             self._ambiguous += 1
             return self._ended(row, "rivals")
         yield
-        z, cov = self._measurement(source, target, match, guess, fixed, normals, tree)
+        # the tests above judge along the information's direction; the factor measures across
+        # the wall itself (`registration.wall_direction`)
+        z, cov = self._measurement(source, target, match, guess,
+                                   self._across_wall(source, target, match, fixed, normals, tree),
+                                   normals, tree)
         self._ended(row, "verified")
         return LoopCandidate(key, j, gtsam.Pose2(*z), cov, key)
+
+    def _across_wall(self, source: np.ndarray, target: np.ndarray, match: registration.Match,
+                     fixed: np.ndarray, normals: np.ndarray, tree: cKDTree) -> np.ndarray:
+        """`fixed`; one direction is taken across the wall the match lies on
+        (`registration.wall_direction`)."""
+        if len(fixed) == 2:
+            return fixed
+        return registration.wall_direction(source, target, match.pose,
+                                           self.p.icp_max_distance_m, normals, tree, fixed,
+                                           math.radians(30.0))
 
     def _measurement(self, source: np.ndarray, target: np.ndarray, match: registration.Match,
                      guess: Pose, fixed: np.ndarray, normals: np.ndarray, tree: cKDTree
@@ -393,8 +420,7 @@ class LoopCloser:
         x, y, th = match.pose
         if len(fixed) < 2:
             free = np.array([-fixed[0][1], fixed[0][0]])
-            off = np.array([x - guess[0], y - guess[1]])
-            x, y = np.array([x, y]) - (off @ free) * free
+            x, y = one_direction_position((x, y), guess[:2], fixed)
             # the free direction carries no information: replace its variance (and its
             # correlations) by free_sigma_m^2
             P = np.eye(3)

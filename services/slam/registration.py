@@ -295,6 +295,28 @@ def strongest_direction(source: np.ndarray, target: np.ndarray,
     return np.array([[1.0, 0.0]]) if info is None else info[1][:, 1][None, :]
 
 
+def wall_direction(source: np.ndarray, target: np.ndarray, pose: tuple[float, float, float],
+                   max_distance_m: float, normals: np.ndarray, tree: cKDTree, fixed: np.ndarray,
+                   max_turn_rad: float) -> np.ndarray:
+    """The direction a match of one straight wall fixes (a unit row, target frame): across the
+    wall, the strongest direction of the point-to-line information on the translation alone,
+    the heading held (every matched point's normal weighs the same, so a stray return cannot
+    turn it). `fixed`, the same with the heading marginalised (`constrained_directions`), is
+    tilted by the normals' noise where the wall is seen from far off: the Schur complement
+    turns a small correlation of the normals with their lever arm into degrees, and a
+    measurement kept from the estimate along the tilted free direction then moves across the
+    wall by the slide along it times the tilt. Where the two differ by more than
+    `max_turn_rad`, the heading is what couples them, and `fixed` stays."""
+    _, J = _point_to_line(source, target, normals, tree, pose, max_distance_m)
+    if len(J) < 3:
+        return fixed
+    _, vecs = np.linalg.eigh(J[:, :2].T @ J[:, :2])
+    across = vecs[:, 1] * (1.0 if vecs[:, 1] @ fixed[0] >= 0 else -1.0)
+    if across @ fixed[0] < math.cos(max_turn_rad):
+        return fixed
+    return across[None, :]
+
+
 def _translation_information(source: np.ndarray, target: np.ndarray,
                              pose: tuple[float, float, float], max_distance_m: float,
                              normals: np.ndarray, tree: cKDTree, heading_weight: float
