@@ -368,7 +368,7 @@ def test_a_wall_seen_from_afar_is_measured_across_itself_wherever_icp_slid_along
                                                heading_weight=weight)
     assert len(info) == 1  # the side alone: one direction
     across = registration.wall_direction(source, target, match, p.icp_max_distance_m, normals,
-                                         tree, info, math.radians(30))
+                                         tree, info, loops.WALL_TURN_MAX_RAD)
     tilt = math.degrees(math.acos(min(1.0, abs(info[0] @ across[0]))))
     # with the heading marginalised, the information's direction is tilted by the normals'
     # noise; with it held, it lies across the hull (y in the target's frame) to 3 deg

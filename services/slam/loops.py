@@ -183,10 +183,16 @@ def to_tangent(cov_params: np.ndarray, theta: float) -> np.ndarray:
     return A @ cov_params @ A.T
 
 
+# A wall's own direction that turns more than this from the information's (heading
+# marginalised) is not the noise's tilt (a few degrees to 15 measured) but the heading coupling
+# them: the information's direction is kept.
+WALL_TURN_MAX_RAD = math.radians(30.0)
+
+
 def one_direction_position(match_xy: Sequence[float], estimate_xy: Sequence[float],
                            fixed: np.ndarray) -> np.ndarray:
     """The loop's position for a match that fixes one direction (`fixed`, a unit row): the
-    match's offset along it, the estimate's across it (the direction the match leaves free)."""
+    match's offset along that direction, the estimate's along the one it leaves free."""
     u = np.asarray(fixed, dtype=float).reshape(2)
     m, e = np.asarray(match_xy, dtype=float), np.asarray(estimate_xy, dtype=float)
     return e + ((m - e) @ u) * u
@@ -400,13 +406,13 @@ class LoopCloser:
 
     def _across_wall(self, source: np.ndarray, target: np.ndarray, match: registration.Match,
                      fixed: np.ndarray, normals: np.ndarray, tree: cKDTree) -> np.ndarray:
-        """`fixed`; one direction is taken across the wall the match lies on
-        (`registration.wall_direction`)."""
+        """The directions the loop factor measures: `fixed` when it holds both; a single one
+        is taken across the wall the match lies on (`registration.wall_direction`)."""
         if len(fixed) == 2:
             return fixed
         return registration.wall_direction(source, target, match.pose,
                                            self.p.icp_max_distance_m, normals, tree, fixed,
-                                           math.radians(30.0))
+                                           WALL_TURN_MAX_RAD)
 
     def _measurement(self, source: np.ndarray, target: np.ndarray, match: registration.Match,
                      guess: Pose, fixed: np.ndarray, normals: np.ndarray, tree: cKDTree
