@@ -284,6 +284,8 @@ def bench_slam(world: str, laps: int, console: Console) -> dict[str, Any]:
     # per keyframe: the work of the ticks after it, (timing name, wall s): its loop stages
     # ("loop") and its share of the marginals recomputed after a loop closure
     after: list[list[tuple[str, float]]] = []
+    # per tick: (keyframes so far, wall s of the whole step): what the lockstep waits for
+    ticks: list[tuple[int, float]] = []
     cpus = os.sched_getaffinity(0) if hasattr(os, "sched_getaffinity") else None
     if cpus:
         os.sched_setaffinity(0, {min(cpus)})
@@ -297,7 +299,10 @@ def bench_slam(world: str, laps: int, console: Console) -> dict[str, Any]:
                 while i < len(stream) and stream[i].stamp_ns <= t:
                     batch.append(stream[i])
                     i += 1
-                for out in slam.step(t, batch):
+                wall0 = time.perf_counter()
+                outs = slam.step(t, batch)
+                ticks.append((len(times), time.perf_counter() - wall0))
+                for out in outs:
                     if out.topic == topics.timing(slam.name):
                         m = json.loads(out.payload)
                         if m["name"] == "keyframe":
@@ -313,15 +318,19 @@ def bench_slam(world: str, laps: int, console: Console) -> dict[str, Any]:
     ms = np.array(times) * 1e3
     map_ms = np.array(map_times) * 1e3
     results: dict[str, Any] = {"world": world, "laps": laps, "keyframes": len(ms)}
-    table = Table("at", "update med", "update p99", "stage p99", "+stages med",
-                  "+stages p99", "map med", "map p99", box=box.SIMPLE_HEAD,
+    tick_kf = np.array([k for k, _ in ticks])
+    tick_ms = np.array([w for _, w in ticks]) * 1e3
+    table = Table("at", "upd med", "upd p99", "stage p99", "+st med", "+st p99", "map med",
+                  "map p99", "tick p99", "tick max", box=box.SIMPLE_HEAD,
                   title=f"vmnav bench slam ({world}): ms, around N keyframes",
-                  caption="update: registration + iSAM2 + marginals + PCM of the loops verified "
-                  "since the last keyframe; stage: one stage of loop verification (one per tick "
-                  "between keyframes); +stages: a keyframe's update and the work of the ticks "
+                  caption="upd: the keyframe update (registration + iSAM2 + marginals + PCM "
+                  "of the loops verified since the last keyframe); stage: one stage of loop "
+                  "verification (one per tick between keyframes); +st: a keyframe's update and "
+                  "the work of the ticks "
                   "after it together (its loop stages; after a loop closure, its share of the "
-                  "old marginals); "
-                  "map: occupancy update and messages")
+                  "old marginals, the submaps it moved); "
+                  "map: occupancy update and messages; tick: all of SLAM's work in one tick "
+                  "(what the lockstep waits for), over the ticks between those keyframes")
     missing: list[str] = []
     for at in (100, 500, 1000):
         if len(ms) < at:
@@ -339,11 +348,15 @@ def bench_slam(world: str, laps: int, console: Console) -> dict[str, Any]:
                "with_loop_p99_ms": float(np.percentile(total, 99)),
                "map_median_ms": float(np.median(mwin)),
                "map_p99_ms": float(np.percentile(mwin, 99))}
+        in_span = tick_ms[(tick_kf >= span.start) & (tick_kf < span.stop)]
+        row["tick_p99_ms"] = float(np.percentile(in_span, 99))
+        row["tick_max_ms"] = float(in_span.max())
         results[f"at_{at}"] = row
         table.add_row(str(at), *("-" if k == "loop_stage_p99_ms" and not row[k]
                                  else f"{row[k]:.1f}" for k in (
             "median_ms", "p99_ms", "loop_stage_p99_ms", "with_loop_median_ms",
-            "with_loop_p99_ms", "map_median_ms", "map_p99_ms")))
+            "with_loop_p99_ms", "map_median_ms", "map_p99_ms", "tick_p99_ms",
+            "tick_max_ms")))
     if table.row_count:
         console.print(table)
     if missing:

@@ -399,6 +399,13 @@ class SlamConfig(_Section):
                                    "on slam/graph at every this many (and when half its "
                                    "keyframes changed), what changed on slam/graph_patch at "
                                    "the others; 1: whole always")
+    occupancy_placements_per_tick: int = Field(40, ge=0, description="a loop closure that "
+                                               "moves more submaps than this (placements: "
+                                               "two per moved submap, one each when the grid "
+                                               "is laid afresh) moves them over the ticks "
+                                               "after its keyframe, this many per tick, and "
+                                               "the grid goes out when they are done (0: all "
+                                               "at the keyframe)")
     occupancy_whole_every: int = Field(20, ge=1, description="keyframes: the whole grid goes "
                                        "out on slam/occupancy at every this many, the changed "
                                        "cells on slam/occupancy_patch at the others (the "

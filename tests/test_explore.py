@@ -249,6 +249,49 @@ def test_old_marginals_after_a_loop_closure_are_recomputed_over_the_ticks_after_
     assert passes >= 1 and converged >= 1
 
 
+def test_a_loop_closure_moves_the_map_over_the_ticks_after_it_and_then_publishes_it(laps_run):
+    # a loop closure that moves more submaps than the budget of placements per tick moves them
+    # over the ticks after its keyframe: no tick does more than the budget, the map a
+    # subscriber holds meanwhile is the one from before the closure, and once they are done it
+    # is, to the cell, the map that moving them all at the keyframe gives; the graphs and scans
+    # are the same either way
+    from vmnav.shared.offline import feed_of
+
+    def run(budget: int):
+        cfg = load_config(run={"max_sim_time_s": 400.0}, mission={"world": LAPS},
+                          slam={"occupancy_placements_per_tick": budget})
+        slam = build("slam", RunContext("t", cfg, ("slam",), None, {}))
+        feed = feed_of(laps_run[0], tuple(slam.inputs), cfg.run.tick_ns, "slam")
+        held, maps, others, deferred, off_keyframe = None, {}, [], 0, 0
+        for t in feed.ticks:
+            keyframes, queued = len(slam.keyframes), slam.occupancy.queued
+            outs = slam.step(t, feed.inboxes.get(t, []))
+            grids = [e for e in outs if e.topic in occupancy_feed.TOPICS]
+            if len(slam.keyframes) == keyframes:
+                assert queued - slam.occupancy.queued <= budget  # this tick's placements
+                off_keyframe += len(grids)
+                assert len(grids) == (queued > 0 and not slam.occupancy.pending)
+            else:
+                deferred += slam.occupancy.pending
+            for env in grids:
+                held = occupancy_feed.follow(held, env)
+            if not slam.occupancy.pending:  # the map of the keyframes so far, all placed
+                maps[len(slam.keyframes)] = held
+            others += [(e.topic, e.payload) for e in outs if e.topic in (
+                *graph_feed.TOPICS, topics.SLAM_SCAN)]
+        return maps, others, deferred, off_keyframe
+
+    at_once, others, deferred, off = run(0)
+    assert deferred == off == 0
+    spread, spread_others, deferred, off = run(4)
+    assert deferred >= 2 and off == deferred  # every deferred move went out when done
+    assert spread_others == others
+    assert set(spread) == set(at_once)
+    for k, grid in at_once.items():
+        assert spread[k].origin_xy == grid.origin_xy, k
+        np.testing.assert_array_equal(spread[k].occupancy, grid.occupancy)
+
+
 def test_loop_audit_measures_each_accepted_loop_against_the_truth(laps_run):
     # `vmnav loops`: one row per loop factor of the final graph, its error the one slam_report
     # takes the worst of, and each loop matched again on true poses

@@ -251,6 +251,49 @@ def test_moving_submaps_gives_the_map_of_placing_them_at_the_new_poses(stay):
     assert (moved.seen >= fresh.seen).all() and (moved.seen != fresh.seen).any()
 
 
+@pytest.mark.parametrize("stay", [(0,), (0, 2)], ids=["most-move", "few-move"])
+def test_a_move_over_budget_waits_for_work_and_then_gives_the_same_map(stay):
+    # with a budget of placements per call, a move that needs more is queued: the grid is
+    # untouched (and so is a submap added meanwhile) until `work` has done it all, a budget per
+    # call; then the grid is the one moving at once gives, to the bit (the same placements in
+    # the same order)
+    from vmnav.services.slam.occupancy import DeformableOccupancy
+
+    rng = np.random.default_rng(4)
+    submaps = {k: (rng.uniform(0, 20, (300, 2)), rng.uniform(0, 20, (60, 2))) for k in range(5)}
+    old = {k: (10.0 + 3 * k, 10.0 + k, 0.2 * k) for k in range(4)}
+    new = {k: p if k in stay else (p[0] + 0.7, p[1] - 0.5, p[2] + 0.05) for k, p in old.items()}
+
+    def grid():
+        occ = DeformableOccupancy((0.0, 0.0, 50.0, 50.0), 0.2, 0.85, 0.4, 5.0)
+        for k in range(4):
+            occ.add(k, old[k], *submaps[k])
+        return occ
+
+    at_once, later = grid(), grid()
+    assert at_once.move(new, 0.1, math.radians(0.5)) == later.move(
+        new, 0.1, math.radians(0.5), budget=2) == 4 - len(stay)
+    at_once.add(4, (30.0, 20.0, 1.0), *submaps[4])
+    before = later.log_odds.copy()
+    later.add(4, (30.0, 20.0, 1.0), *submaps[4])
+    # laid afresh: once for the base layer, once per submap; moved: out and in per submap
+    queued = 1 + 5 if len(stay) == 1 else 2 * (4 - len(stay)) + 1
+    assert later.pending and later.queued == queued
+    np.testing.assert_array_equal(later.log_odds, before)
+    calls = 0
+    while later.work(2):
+        calls += 1
+        assert later.queued == max(queued - 2 * calls, 0)
+    assert calls == math.ceil(queued / 2) and not later.pending
+    np.testing.assert_array_equal(later.log_odds, at_once.log_odds)
+    np.testing.assert_array_equal(later.seen, at_once.seen)
+    assert later.placed == at_once.placed
+    # a move within the budget is done at once, as without one
+    assert later.move({**old, 4: (30.0, 20.0, 1.0)}, 0.1, math.radians(0.5),
+                      budget=100) == 4 - len(stay)
+    assert not later.pending
+
+
 def test_a_submap_votes_once_per_cell_and_a_hit_outweighs_free():
     from vmnav.services.slam.occupancy import DeformableOccupancy
 

@@ -25,7 +25,6 @@ from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
-from scipy.spatial import cKDTree
 
 from vmnav.services.mapper import sci
 from vmnav.shared.geometry import covariance_to_map
@@ -276,6 +275,10 @@ class IncrementalMap:
         self.grid, self._stacked = grid, None
         if not changed.any():
             return True
+        # here, not at the top: a mission's mapper builds once and never regrids, and
+        # scipy.spatial is a third of its process's imports
+        from scipy.spatial import cKDTree
+
         tree = cKDTree(grid.centers[changed])
         reach = self.p.range_m + self.p.resolution_m * math.sqrt(2.0)
         for (key, pose), fp in list(self._footprints.items()):

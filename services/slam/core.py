@@ -7,8 +7,9 @@ outputs: slam/pose (every tick), and per keyframe the pose graph (whole on slam/
          (the whole grid on slam/occupancy every `occupancy_whole_every` keyframes, the cells
          changed since on slam/occupancy_patch in between: shared/occupancy_feed.py),
          slam/timing (wall time of the keyframe update, of the map update, of each stage
-         of loop verification run in a tick between keyframes, and of each tick's share of
-         the marginals recomputed after a loop closure)
+         of loop verification run in a tick between keyframes, of each tick's share of the
+         submaps a loop closure moved, "map_moves", and of its share of the marginals
+         recomputed after a loop closure)
 
 Per keyframe (every `keyframe_distance_m` or `keyframe_angle_deg` of dead-reckoned motion):
   1. the sonar features since the last keyframe, carried into the new keyframe's frame by dead
@@ -19,7 +20,10 @@ Per keyframe (every `keyframe_distance_m` or `keyframe_angle_deg` of dead-reckon
      previous keyframe; iSAM2 update;
   4. the new keyframe's loop candidates go to the `LoopCloser`, which verifies them one stage
      per tick until the next keyframe, so that no tick carries a whole loop search;
-  5. the occupancy submap of the keyframe; submaps of keyframes the optimiser moved move along.
+  5. the occupancy submap of the keyframe; submaps of keyframes the optimiser moved move along
+     (when a loop closure moves more of them than `occupancy_placements_per_tick` placements,
+     that many per tick between keyframes, the grid going out as soon as they are all done:
+     until then the map published is the one from before the closure).
 
 Marginals: after a keyframe without loop closures only the `marginals_recent` keyframes before
 it are recomputed (information from a new odometry factor fades within a few keyframes). A loop
@@ -320,7 +324,8 @@ class Slam:
         poses = {k.key: _pose(self.backend.pose(k.key)) for k in self.keyframes}
         # keyframes the optimiser moved carry their submaps along: the deformable map
         self.occupancy.move({k: p for k, p in poses.items() if k in self.occupancy.placed},
-                            self.cfg.occupancy_move_m, math.radians(self.cfg.occupancy_move_deg))
+                            self.cfg.occupancy_move_m, math.radians(self.cfg.occupancy_move_deg),
+                            budget=self.cfg.occupancy_placements_per_tick)
         self.occupancy.add(kf.key, poses[kf.key], kf.free, kf.hits)
         keys = tuple(poses)
         graph = PoseGraph(
@@ -381,6 +386,15 @@ class Slam:
             if self.loops.step():
                 out.append(Envelope.wrap(topics.timing(self.name), t_ns,
                                          Timing(name="loop", wall_s=time.perf_counter() - wall0)))
+            wall0 = time.perf_counter()
+            if self.occupancy.work(self.cfg.occupancy_placements_per_tick):
+                if not self.occupancy.pending:  # the moved map, as soon as it is whole
+                    whole, grid = self.occupancy.update(t_ns, self.cfg.occupancy_whole_every)
+                    out.append(Envelope.wrap(
+                        topics.SLAM_OCCUPANCY if whole else topics.SLAM_OCCUPANCY_PATCH,
+                        t_ns, grid))
+                out.append(Envelope.wrap(topics.timing(self.name), t_ns, Timing(
+                    name="map_moves", wall_s=time.perf_counter() - wall0)))
             wall0 = time.perf_counter()
             if self._sweep_marginals():
                 out.append(Envelope.wrap(topics.timing(self.name), t_ns, Timing(

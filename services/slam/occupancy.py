@@ -5,11 +5,18 @@ Every keyframe keeps its own submap: the cells its sonar saw free and occupied, 
 frame. The global log-odds grid is the sum of the submaps placed at their keyframes' current
 poses, so when loop closures move keyframes the map moves with them (`move`: log-odds add
 up, so a submap moves by taking it back at its old pose and adding it at its new one).
+
+A loop closure can move hundreds of submaps at once, each placement a fraction of a millisecond:
+with a budget (`move(..., budget=N)`), a move that needs more than N placements is queued
+instead, and `work` does N of them per call (SLAM: one call per tick between keyframes), so
+that no tick of the lockstep carries the whole map. The grid is read only when it is published,
+which is after the queue is done (`pending`), never half moved.
 """
 
 from __future__ import annotations
 
 import math
+from collections import deque
 
 import numba
 import numpy as np
@@ -81,6 +88,9 @@ class DeformableOccupancy:
         # the cells changed since the last `update` ([r0, r1) x [c0, c1)), and the observed ones
         self._dirty = (0, self.shape[0], 0, self.shape[1])
         self._seen_box = (self.shape[0], 0, self.shape[1], 0)
+        # placements a move left for later (`work`): (key, pose, sign), or None for "lay the
+        # grid afresh from the base layer"; `placed` already says where each submap will lie
+        self._queue: deque[tuple[int, tuple[float, float, float], float] | None] = deque()
 
     def set_base(self, grid: OccupancyGrid) -> None:
         """Lay a recorded occupancy grid (percent, -1 unknown) under the submaps, once."""
@@ -130,7 +140,10 @@ class DeformableOccupancy:
             hits: np.ndarray) -> None:
         """Keep keyframe `key`'s submap and place it at `pose`."""
         self.submaps[key] = (self._thin(free), self._thin(hits))
-        self._place(pose, *self.submaps[key])
+        if self._queue:  # after the placements waiting, not among the submaps half moved
+            self._queue.append((key, pose, 1.0))
+        else:
+            self._place(pose, *self.submaps[key])
         self.placed[key] = pose
 
     def _thin(self, local: np.ndarray) -> np.ndarray:
@@ -153,12 +166,17 @@ class DeformableOccupancy:
         return ((cells + 0.5) * self.res).astype(np.float32)
 
     def move(self, poses: dict[int, tuple[float, float, float]], tolerance_m: float,
-             tolerance_rad: float) -> int:
+             tolerance_rad: float, budget: int = 0) -> int:
         """Move the submaps whose keyframes moved more than the tolerances since they were
         placed (far cheaper than placing every submap again when a loop closure moves a part of
         the trajectory); returns how many moved. When most of them move, the grid is laid
         afresh instead (one placement per submap rather than two per moved one). Cells that
-        only the moved submaps saw keep their `seen` mark."""
+        only the moved submaps saw keep their `seen` mark.
+
+        `budget` > 0: a move of more placements than that is queued for `work` (and so is
+        every `add` until the queue is done); placements still queued from an earlier move are
+        done first."""
+        self.finish()
         moving = []
         for key in sorted(self.submaps):
             old, new = self.placed[key], poses[key]
@@ -168,18 +186,50 @@ class DeformableOccupancy:
                     turn > tolerance_rad):
                 moving.append(key)
         if 2 * len(moving) > len(self.submaps):
-            self.log_odds[:] = self.base_log_odds
-            self._touch(0, self.shape[0], 0, self.shape[1])
             for key in moving:
                 self.placed[key] = poses[key]
-            for key in sorted(self.submaps):
-                self._place(self.placed[key], *self.submaps[key])
-            return len(moving)
-        for key in moving:
-            self._place(self.placed[key], *self.submaps[key], sign=-1.0)
-            self._place(poses[key], *self.submaps[key])
-            self.placed[key] = poses[key]
+            self._queue.append(None)
+            self._queue.extend((key, self.placed[key], 1.0) for key in sorted(self.submaps))
+        else:
+            for key in moving:
+                self._queue.append((key, self.placed[key], -1.0))
+                self._queue.append((key, poses[key], 1.0))
+                self.placed[key] = poses[key]
+        if budget <= 0 or len(self._queue) <= budget:
+            self.finish()
         return len(moving)
+
+    @property
+    def queued(self) -> int:
+        """Placements a move left for `work` (laying the grid afresh counts as one)."""
+        return len(self._queue)
+
+    @property
+    def pending(self) -> bool:
+        """Whether placements of a move wait in the queue (the grid is half moved)."""
+        return bool(self._queue)
+
+    def work(self, budget: int) -> bool:
+        """Up to `budget` queued placements (laying the grid afresh counts as one); False when
+        none were queued."""
+        if not self._queue:
+            return False
+        for _ in range(budget):
+            if not self._queue:
+                break
+            op = self._queue.popleft()
+            if op is None:
+                self.log_odds[:] = self.base_log_odds
+                self._touch(0, self.shape[0], 0, self.shape[1])
+            else:
+                key, pose, sign = op
+                self._place(pose, *self.submaps[key], sign=sign)
+        return True
+
+    def finish(self) -> None:
+        """Every queued placement."""
+        while self._queue:
+            self.work(len(self._queue))
 
     def message(self, stamp_ns: int) -> OccupancyGrid:
         """The observed part of the grid, as occupancy percent (-1: never observed)."""
@@ -197,7 +247,8 @@ class DeformableOccupancy:
         (`OccupancyGrid.patched`): the observed part only grows, so a newly seen cell is a
         changed one, and a changed cell is never -1. A loop closure that moves most submaps
         changes cells all over the grid: its window is the grid's size, but mostly -1, which
-        compresses like the cells it changed."""
+        compresses like the cells it changed. Placements still queued (`pending`) are not
+        in it yet: their cells go out in the update after `work` has done them."""
         window = self._observed_update()
         empty = np.zeros((0, 0), np.int8)
         if window is None:
