@@ -59,12 +59,18 @@ class ZenohConfig(_Section):
         "startup_timeout_s) for each to join, run elsewhere as `vmnav service NAME`"
     )
     fork_server: bool = Field(
-        False, description="start the services by forking them from one server process that "
+        True, description="start the services by forking them from one server process that "
         "has imported the built-in services' modules once (Python's multiprocessing "
         "forkserver), not as a fresh interpreter each: on 2 cores the imports were most of the "
-        "start-up (5.1 s instead of 6.5-6.8 s). Off by default until an intermittent failure "
-        "is understood (once in four test runs, no forked service reached its launcher). Off: "
-        "`python -m vmnav.shared.zenoh_service` per service"
+        "start-up (4.8 s instead of 6.3 s). Forked services that have not all come up within "
+        "fork_startup_timeout_s are stopped and started again as fresh interpreters (seen "
+        "once in four test runs before that fallback: no forked service reached its "
+        "launcher). Off: `python -m vmnav.shared.zenoh_service` per service"
+    )
+    fork_startup_timeout_s: float = Field(
+        30.0, gt=0, description="s: how long forked services get to come up before the "
+        "launcher stops them, and the fork server, and starts fresh interpreters instead "
+        "(which get run.startup_timeout_s)"
     )
 
 

@@ -18,5 +18,9 @@ class RunError(VmnavError):
     """A run could not start or did not finish: a service died, stalled or failed."""
 
 
+class StartupError(RunError):
+    """The services of a run did not all come up: one died, or the start-up timeout passed."""
+
+
 class UnknownTopicError(VmnavError):
     """A topic name is not in `vmnav.shared.topics`."""

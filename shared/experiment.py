@@ -166,6 +166,13 @@ def atomic_write(path: Path, data: bytes) -> None:
         raise
 
 
+def _outcome_config(config: dict[str, Any]) -> dict[str, Any]:
+    """The part of a resolved config that can change a trial's outcome: not how Zenoh runs
+    (a trial runs in-process), so that a vmnav that starts services otherwise still grows the
+    same grid."""
+    return {k: v for k, v in config.items() if k != "zenoh"}
+
+
 def open_out_dir(out: Path, settings: Settings) -> None:
     """Create OUT_DIR for `settings`, or check that it holds the same experiment. The grid may
     grow between runs (more seeds, another planner): its trials are added to the same tables."""
@@ -179,8 +186,11 @@ def open_out_dir(out: Path, settings: Settings) -> None:
                 from None
         # the grid may grow by an env: only the worlds both know must be the same files
         common = set(theirs.get("worlds", {})) & set(mine.get("worlds", {}))
-        differ = _differences({**theirs, "worlds": {k: theirs["worlds"][k] for k in common}},
-                              {**mine, "worlds": {k: mine["worlds"][k] for k in common}})
+        differ = _differences(
+            {**theirs, "worlds": {k: theirs["worlds"][k] for k in common},
+             "config": _outcome_config(theirs.get("config", {}))},
+            {**mine, "worlds": {k: mine["worlds"][k] for k in common},
+             "config": _outcome_config(mine.get("config", {}))})
         if differ:
             raise ExperimentError(
                 f"{out} holds another experiment (its {', '.join(differ[:3])} differ); use "

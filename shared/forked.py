@@ -1,5 +1,6 @@
 """Services forked from a server that has imported their modules once (`zenoh.fork_server`,
-off by default).
+on by default; services that do not come up in time are started again as fresh interpreters:
+`zenoh_runner.run_zenoh`).
 
 A Zenoh run starts seven services. As fresh interpreters each imports numpy, pydantic, Zenoh,
 vmnav's messages and its own libraries (open3d, GTSAM, numba, scipy): some 8 CPU seconds that two
@@ -21,8 +22,10 @@ terminate, kill.
 
 from __future__ import annotations
 
+import contextlib
 import multiprocessing
 import os
+import signal
 import subprocess
 import sys
 import threading
@@ -36,6 +39,21 @@ _CONTEXT: Any = None
 def start_server(preload: Iterable[str], env: Mapping[str, str]) -> None:
     """Start the server (once per process) without waiting for its imports."""
     _context(preload, env)
+
+
+def stop_server() -> None:
+    """Stop the server (killed: one that forks no more may not answer a request to stop), so
+    that the next forked service starts a fresh one."""
+    from multiprocessing import forkserver
+
+    with _LOCK:
+        server = forkserver._forkserver
+        pid = getattr(server, "_forkserver_pid", None)
+        if pid is None:
+            return
+        with contextlib.suppress(ProcessLookupError):
+            os.kill(pid, signal.SIGKILL)
+        server._stop()
 
 
 def _context(preload: Iterable[str], env: Mapping[str, str]) -> Any:

@@ -46,8 +46,8 @@ from vmnav.shared.bus import (
     Counts,
     Envelope,
 )
-from vmnav.shared.errors import RunError
-from vmnav.shared.forked import ForkedService, start_server
+from vmnav.shared.errors import RunError, StartupError
+from vmnav.shared.forked import ForkedService, start_server, stop_server
 from vmnav.shared.lockstep import (
     RunResult,
     TickCallback,
@@ -278,27 +278,37 @@ class ZenohBackend:
         return "services " + ", ".join(names)
 
     def _wait(self, until: Callable[[], bool], waiting_for: Callable[[], str],
-              stalled: Callable[[], str] | None = None) -> None:
+              stalled: Callable[[], str] | None = None, hard: bool = False) -> None:
         """Handle events until `until()`; past the deadline, a run that made no progress stops
-        with a message naming what it waited for."""
+        with a message naming what it waited for (`hard`: past it whatever the events, as a
+        start-up time limit is)."""
         while not until():
             try:
                 self._handle(*self.events.get(timeout=POLL_S))
+                late = hard and time.monotonic() > self.deadline and not until()
             except queue.Empty:
                 self._check_procs()
-                if time.monotonic() > self.deadline:
-                    raise RunError(stalled() if stalled else (
-                        f"run stalled: no progress for {self.ctx.config.run.stall_timeout_s:.0f} "
-                        f"s while waiting for {waiting_for()}")) from None
+                late = time.monotonic() > self.deadline
+            if late:
+                raise RunError(stalled() if stalled else (
+                    f"run stalled: no progress for {self.ctx.config.run.stall_timeout_s:.0f} "
+                    f"s while waiting for {waiting_for()}"))
 
-    def wait_ready(self) -> None:
-        limit = self.ctx.config.run.startup_timeout_s
+    def wait_ready(self, limit_s: float | None = None) -> None:
+        """Until every service is up (`run.startup_timeout_s`, or `limit_s`); StartupError when
+        one died or the time passed."""
+        limit = self.ctx.config.run.startup_timeout_s if limit_s is None else limit_s
         self.deadline = time.monotonic() + limit
         want = set(self.ctx.services)
-        self._wait(lambda: want <= self.ready, str, lambda: self._not_up(want - self.ready))
+        try:
+            self._wait(lambda: want <= self.ready, str,
+                       lambda: self._not_up(want - self.ready, limit), hard=True)
+        except StartupError:
+            raise
+        except RunError as exc:
+            raise StartupError(str(exc)) from None
 
-    def _not_up(self, missing: set[str]) -> str:
-        limit = self.ctx.config.run.startup_timeout_s
+    def _not_up(self, missing: set[str], limit: float) -> str:
         external = sorted(missing & set(self.ctx.config.zenoh.external))
         if external:
             return (f"{', '.join(external)} did not join within {limit:.0f} s (--external: "
@@ -358,9 +368,33 @@ def run_zenoh(
     """Run every service of `ctx` as its own process, lockstep over Zenoh.
 
     By default the launcher hosts a router-mode session on a free loopback port and starts each
-    service with `vmnav service NAME`. With `spawn=False` it only coordinates: the services are
-    started elsewhere (containers, other machines) and join through `ctx.config.zenoh`.
+    service with `vmnav service NAME`, forked from the fork server (`zenoh.fork_server`). Forked
+    services that do not all come up within `zenoh.fork_startup_timeout_s` are stopped, with
+    the server, and the run starts again (a new router, the same run id) with a fresh
+    interpreter per service; their logs stay beside the new ones as NAME.forked.log. With
+    `spawn=False` it only coordinates: the services are started elsewhere (containers, other
+    machines) and join through `ctx.config.zenoh`.
     """
+    fork = spawn and ctx.config.zenoh.fork_server
+    if fork and not ctx.config.zenoh.external:  # (services run elsewhere get their own time)
+        logs: dict[str, Path] = {}
+        try:
+            return _run_once(ctx, on_tick, log_dir, spawn, logs, fork=True)
+        except StartupError as exc:
+            stop_server()
+            for log in logs.values():
+                if log.exists():
+                    log.replace(log.with_suffix(".forked.log"))
+            print(f"vmnav: the forked services did not come up ({exc}); starting them as "
+                  "fresh interpreters", file=sys.stderr, flush=True)
+        fork = False
+    return _run_once(ctx, on_tick, log_dir, spawn, {}, fork=fork)
+
+
+def _run_once(ctx: RunContext, on_tick: TickCallback | None, log_dir: Path | None, spawn: bool,
+              logs: dict[str, Path], fork: bool) -> RunResult:
+    """`run_zenoh` once: the services forked (`fork`) or as fresh interpreters; `logs` gets the
+    log of each service started."""
     zcfg = ctx.config.zenoh
     check_zenoh_config(zcfg)  # an endpoint or config file that cannot work fails here, at once
     if zcfg.router_endpoint or zcfg.config_file:
@@ -379,7 +413,6 @@ def run_zenoh(
 
     queryable = session.declare_queryable(topics.control_key(ctx.run_id, "ctl/manifest"), answer)
     procs: dict[str, ServiceProcess] = {}
-    logs: dict[str, Path] = {}
     backend = None
     try:
         backend = ZenohBackend(session, ctx, procs, logs)
@@ -390,11 +423,11 @@ def run_zenoh(
             for name in ctx.services:
                 if name not in zcfg.external:
                     logs[name] = log_dir / f"{name}.log"
-                    procs[name] = _spawn(name, ctx, endpoint, logs[name])
+                    procs[name] = _spawn(name, ctx, endpoint, logs[name], fork)
         for name in zcfg.external:
             print(f"waiting for {name} to join (up to {ctx.config.run.startup_timeout_s:g} s): "
                   f"run `{join_command(name, ctx, endpoint)}`", file=sys.stderr, flush=True)
-        backend.wait_ready()
+        backend.wait_ready(zcfg.fork_startup_timeout_s if fork and not zcfg.external else None)
         with frozen_heap():
             return backend.run(on_tick)
     finally:
@@ -440,13 +473,13 @@ def prestart(services: Sequence[str], config: VmnavConfig) -> None:
         start_server(_preload(services, config), _service_env())
 
 
-def _spawn(name: str, ctx: RunContext, endpoint: str, log: Path) -> ServiceProcess:
+def _spawn(name: str, ctx: RunContext, endpoint: str, log: Path, fork: bool) -> ServiceProcess:
     # `vmnav service` without the CLI's own imports (typer, rich): half a second less per process
     argv = ["service", name, "--namespace", ctx.run_id, "--connect", endpoint]
     if ctx.config.zenoh.config_file:
         argv += ["--zenoh-config", str(ctx.config.zenoh.config_file)]
     env = _service_env()
-    if ctx.config.zenoh.fork_server:
+    if fork:
         return ForkedService(argv, env, str(log), _preload(ctx.services, ctx.config))
     cmd = [sys.executable, "-m", "vmnav.shared.zenoh_service", *argv]
     with open(log, "wb") as out:

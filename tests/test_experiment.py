@@ -180,6 +180,12 @@ def test_bad_input_is_a_one_line_error(experiment, tmp_path):
     config.write_text("[planner]\nalpha_per_m = 2.0\n")
     _one_line_error(run_cli("experiment", "run", str(out), *GRID, "--config", str(config)),
                     "holds another experiment (its config.planner.alpha_per_m differ)")
+    # how Zenoh starts services decides no trial (trials run in-process): the same grid
+    zenoh = tmp_path / "z.toml"
+    zenoh.write_text("[zenoh]\nfork_server = false\n")
+    proc = run_cli("experiment", "run", str(out), *GRID, "--trials", "2", "--config",
+                   str(zenoh))  # every trial done: nothing to run
+    assert proc.returncode == 0 and "nothing to run" in proc.stderr, proc.stderr
     _one_line_error(run_cli("experiment", "run", fresh, *GRID, "--scheduler",
                             "tcp://127.0.0.1:9", "--connect-timeout", "1"),
                     "cannot reach the Dask scheduler at tcp://127.0.0.1:9")

@@ -28,9 +28,13 @@ def digests(tmp_path_factory):
             path = tmp / f"{runner}-{i}.mcap"
             toy_run(runner, path, toy_config(seed=7))
             out[(runner, i)] = payload_digest(path)
-    forked = tmp / "zenoh-forked.mcap"  # the services forked from one server
+    # the services forked from one server (the default), and as a fresh interpreter each
+    forked = tmp / "zenoh-forked.mcap"
     toy_run("zenoh", forked, _forked(toy_config(seed=7)))
     out["forked"] = payload_digest(forked)
+    fresh = tmp / "zenoh-fresh.mcap"
+    toy_run("zenoh", fresh, toy_config(seed=7).with_overrides(zenoh={"fork_server": False}))
+    out["fresh"] = payload_digest(fresh)
     other = tmp / "inproc-seed8.mcap"
     toy_run("inproc", other, toy_config(seed=8))
     out["seed8"] = payload_digest(other)
@@ -55,7 +59,36 @@ def _forked(cfg):
 
 
 def test_forked_services_run_as_fresh_interpreters_do(digests):
-    assert digests["forked"] == digests[("zenoh", 0)]
+    assert digests["forked"] == digests["fresh"] == digests[("zenoh", 0)]
+
+
+def test_forked_services_that_do_not_come_up_in_time_start_again_as_fresh_interpreters(
+        tmp_path, digests, capfd):
+    """A fork server that forks services which then do not all come up (seen once in four test
+    runs, unexplained) costs `zenoh.fork_startup_timeout_s`, not the run: the launcher stops
+    them and the server, and starts a fresh interpreter per service. Forced here by a time
+    limit that no forked service can meet."""
+    from multiprocessing import forkserver
+
+    cfg = toy_config(seed=7).with_overrides(zenoh={"fork_server": True,
+                                                   "fork_startup_timeout_s": 0.01})
+    parents: dict[str, int] = {}
+
+    def on_tick(t_ns, status):
+        if not parents:
+            for p in psutil.Process().children(recursive=True):
+                words = " ".join(p.cmdline()).split()
+                if "vmnav.shared.zenoh_service" in words:
+                    parents[words[words.index("service") + 1]] = p.ppid()
+
+    result = toy_run("zenoh", tmp_path / "r.mcap", cfg, on_tick=on_tick)
+    assert result.stop_reason == "time-limit" and result.ticks > 0
+    assert "the forked services did not come up" in capfd.readouterr().err
+    # fresh interpreters, started by the launcher itself; the server is gone, and the run is
+    # the one every other runner gives
+    assert set(parents) == set(graph("toy")) and set(parents.values()) == {os.getpid()}
+    assert forkserver._forkserver._forkserver_pid is None
+    assert payload_digest(tmp_path / "r.mcap") == digests[("inproc", 0)]
 
 
 def test_services_are_forked_from_one_server_and_named_in_the_process_list(tmp_path):
