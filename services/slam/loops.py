@@ -343,6 +343,7 @@ class LoopCloser:
         fixed = registration.constrained_directions(
             source, target, match.pose, p.icp_max_distance_m, normals, tree, p.degenerate_ratio,
             heading_weight=weight)
+        yield  # the match on the whole source is a stage of its own, the restarts one each
         # repeatability along the fixed directions: from starts around the match, ICP must come
         # back to it (an arc of a pen: where ICP ends depends on where it starts)
         ends = []
