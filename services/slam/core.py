@@ -338,9 +338,13 @@ class Slam:
         out.append(Envelope.wrap(topic, stamp, message))
         out.append(Envelope.wrap(topics.SLAM_SCAN, stamp, KeyframeScan(
             stamp, kf.key, poses[kf.key], kf.points.astype(np.float32))))
-        whole, grid = self.occupancy.update(stamp, self.cfg.occupancy_whole_every)
+        self._publish_occupancy(stamp, out)
+
+    def _publish_occupancy(self, stamp_ns: int, out: list[Envelope]) -> None:
+        """The grid's changes since the last message: whole or a patch (`update`)."""
+        whole, grid = self.occupancy.update(stamp_ns, self.cfg.occupancy_whole_every)
         out.append(Envelope.wrap(topics.SLAM_OCCUPANCY if whole else topics.SLAM_OCCUPANCY_PATCH,
-                                 stamp, grid))
+                                 stamp_ns, grid))
 
     def _cov_tuple(self, key: int) -> tuple[float, ...]:
         """Keyframe `key`'s marginal as the message's 9 floats, made again only when the
@@ -389,10 +393,7 @@ class Slam:
             wall0 = time.perf_counter()
             if self.occupancy.work(self.cfg.occupancy_placements_per_tick):
                 if not self.occupancy.pending:  # the moved map, as soon as it is whole
-                    whole, grid = self.occupancy.update(t_ns, self.cfg.occupancy_whole_every)
-                    out.append(Envelope.wrap(
-                        topics.SLAM_OCCUPANCY if whole else topics.SLAM_OCCUPANCY_PATCH,
-                        t_ns, grid))
+                    self._publish_occupancy(t_ns, out)
                 out.append(Envelope.wrap(topics.timing(self.name), t_ns, Timing(
                     name="map_moves", wall_s=time.perf_counter() - wall0)))
             wall0 = time.perf_counter()

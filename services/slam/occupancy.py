@@ -228,8 +228,7 @@ class DeformableOccupancy:
 
     def finish(self) -> None:
         """Every queued placement."""
-        while self._queue:
-            self.work(len(self._queue))
+        self.work(len(self._queue))
 
     def message(self, stamp_ns: int) -> OccupancyGrid:
         """The observed part of the grid, as occupancy percent (-1: never observed)."""
