@@ -225,6 +225,27 @@ def test_clusters_of_occupied_cells():
     assert centres == pytest.approx(np.array([[12.0, 12.0], [82.0, 42.0]]), abs=0.01)
 
 
+def test_clustering_loads_without_pandas_and_leaves_it_importable():
+    """A fresh interpreter: scikit-learn loads with pandas hidden, k-means runs, and pandas
+    imports afterwards (a scikit-learn that needed pandas would fail here)."""
+    import subprocess
+    import sys
+
+    code = ("import sys\n"
+            "from vmnav.services.planner.actions import cluster_centres, import_clustering\n"
+            "import_clustering()\n"
+            "assert 'pandas' not in sys.modules, 'scikit-learn loaded pandas'\n"
+            "import numpy as np\n"
+            "c = cluster_centres(np.array([[0., 0.], [0., 1.], [9., 9.], [9., 8.]]), 2, 0)\n"
+            "print(sorted(round(float(v), 3) for v in c[:, 1]))\n"
+            "import pandas\n"
+            "print(pandas.DataFrame({'a': [1]}).shape)\n")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
+                         timeout=120)
+    assert out.returncode == 0, out.stderr
+    assert out.stdout.split("\n")[:2] == ["[0.5, 8.5]", "(1, 1)"]
+
+
 def test_shortest_distance_actions_along_the_path():
     path = np.array([[0.0, 0.0], [10.0, 0.0], [10.0, 40.0]])
     (a,) = act.shortest_distance_actions(path, 25.0, 1)

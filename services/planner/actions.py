@@ -8,6 +8,7 @@ its text asks for a *minimum* separation, which is what is done here.
 from __future__ import annotations
 
 import math
+import sys
 from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any
@@ -73,9 +74,22 @@ def distance_to_polyline(points: np.ndarray, path: np.ndarray) -> np.ndarray:
 def import_clustering() -> tuple[Any, Any]:
     """(KMeans, threadpool_limits), imported on first use: scikit-learn takes about a second to
     import, and only the strategies that revisit places cluster (a planner process that never
-    does starts without it; one that will imports it while it is built)."""
-    from sklearn.cluster import KMeans
-    from threadpoolctl import threadpool_limits
+    does starts without it; one that will imports it while it is built).
+
+    scikit-learn imports pandas when it is installed (vmnav's reports use it), for one helper
+    that k-means never calls (`sklearn.utils.fixes.pd_fillna`): half of scikit-learn's import
+    time here (0.19 of 0.40 s). Unless pandas is loaded already, it is hidden while scikit-learn
+    loads (an `import pandas` then raises ImportError, which scikit-learn expects), and
+    importable again afterwards."""
+    hide = "pandas" not in sys.modules
+    if hide:
+        sys.modules["pandas"] = None  # type: ignore[assignment] - the import system's "absent"
+    try:
+        from sklearn.cluster import KMeans
+        from threadpoolctl import threadpool_limits
+    finally:
+        if hide and sys.modules.get("pandas", 0) is None:
+            del sys.modules["pandas"]
 
     return KMeans, threadpool_limits
 
