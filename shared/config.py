@@ -316,10 +316,12 @@ class SlamConfig(_Section):
                                              "directions but whose restarts come back along "
                                              "its strongest one only (a quay wall with a "
                                              "dock's ends along it) is kept as a match of that "
-                                             "one direction (False: rejected). Off: on the "
-                                             "marina's seed 0 it doubled the loops (95 to 192, "
-                                             "the seawall's return tied to the start) and "
-                                             "the graph's RMSE rose from 5.8 to 7.6 m")
+                                             "one direction (False: rejected). Off: SLAM "
+                                             "re-run with it on the nine priors doubles the "
+                                             "loops, and the mean RMSE falls 3.59 to 3.23 m "
+                                             "(marina seed 2: 10.5 to 4.5 m), but the worst "
+                                             "loop is under 1 m on 3 of 9 instead of 8 "
+                                             "(bridge-tunnel seed 0: 10.2 m, a bent off)")
     loop_degenerate_ratio: float = Field(0.05, gt=0, lt=1, description="a match fixes only "
                                          "one direction when the other has less than this "
                                          "share of its information (a straight wall: the "
