@@ -163,7 +163,8 @@ def run(
     rate = counts.done / wall * 3600 if wall > 0 else float("nan")
     console.print(
         f"{counts.done} trials run ({counts.failed} did not reach the goal, {counts.errors} "
-        f"errors), {counts.skipped} already in {out_dir}; {wall:.0f} s on {n_workers} workers: "
+        f"errors), {counts.skipped} already in {out_dir}; {wall:.0f} s on {n_workers} "
+        f"worker{'s' if n_workers != 1 else ''}: "
         f"{rate:.0f} trials/hour")
     print(json.dumps({"out_dir": str(out_dir), "trials": counts.total, "run": counts.done,
                       "failed": counts.failed, "errors": counts.errors,
