@@ -80,8 +80,9 @@ def import_clustering() -> tuple[Any, Any]:
     that k-means never calls (`sklearn.utils.fixes.pd_fillna`): half of scikit-learn's import
     time here (0.19 of 0.40 s). Unless pandas is loaded already, it is hidden while scikit-learn
     loads (an `import pandas` then raises ImportError, which scikit-learn expects), and
-    importable again afterwards."""
-    hide = "pandas" not in sys.modules
+    importable again afterwards. Only the first call, the one that loads scikit-learn, hides
+    it: later calls (one per replan) leave `sys.modules` alone."""
+    hide = "pandas" not in sys.modules and "sklearn" not in sys.modules
     if hide:
         sys.modules["pandas"] = None  # type: ignore[assignment] - the import system's "absent"
     try:
