@@ -452,7 +452,9 @@ def run_trial(trial: Trial, world: WorldRef, prior: PriorData | bytes, settings:
     from threadpoolctl import threadpool_limits
 
     from vmnav.shared.missions import run_mission
+    from vmnav.shared.runs import git_revision
 
+    git_revision()  # the revision the worker's code comes from, before a trial can import more
     data = prior.data if isinstance(prior, PriorData) else prior
     tmp = Path(tempfile.mkdtemp(prefix="vmnav-trial-"))
     try:

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import functools
 import json
 import platform
 import secrets
@@ -38,7 +39,12 @@ def package_versions() -> dict[str, str]:
     return out
 
 
+@functools.cache
 def git_revision() -> str:
+    """The revision of vmnav's source (with "-dirty" for uncommitted changes), "unknown" outside
+    a git checkout. Taken once per process: what a process records is the code it loaded, and a
+    long-running one (an experiment's Dask worker) must not stamp its later results with commits
+    made while it ran."""
     src = Path(__file__).resolve().parent
     try:
         rev = subprocess.run(["git", "-C", str(src), "rev-parse", "HEAD"], capture_output=True,

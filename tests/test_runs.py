@@ -246,3 +246,25 @@ def test_a_fork_server_that_died_is_started_again(tmp_path):
     # started under the services' settings again, not the launcher's environment as it is
     assert "ZENOH_RUNTIME" in psutil.Process(again).environ()
     assert inspect(tmp_path / "b.mcap").channels
+
+
+def test_the_git_revision_is_the_one_the_process_started_with(monkeypatch):
+    """A long-running process (an experiment's Dask worker) records the revision its code came
+    from, not a commit made while it ran."""
+    import subprocess
+
+    from vmnav.shared import runs
+
+    heads = iter(["a" * 40, "b" * 40])
+
+    def fake_git(args, **kwargs):
+        out = next(heads) if "rev-parse" in args else ""
+        return subprocess.CompletedProcess(args, 0, stdout=out + "\n", stderr="")
+
+    runs.git_revision.cache_clear()
+    monkeypatch.setattr(runs.subprocess, "run", fake_git)
+    try:
+        assert runs.git_revision() == "a" * 40
+        assert runs.git_revision() == "a" * 40  # HEAD moved to b...: still a
+    finally:
+        runs.git_revision.cache_clear()
