@@ -104,6 +104,29 @@ def test_clearance_keeps_off_obstacles():
     assert c.free_point(40.0, 20.0) and not c.free_point(43.0, 20.0)
 
 
+def test_the_bounds_keep_the_clearance_as_a_wall_does():
+    # a world's edge may cut a structure that goes on past it (a breakwater run to the edge,
+    # unmapped at its end): a path keeps the clearance from the bounds, only the vehicle's own
+    # surroundings need not
+    c = ClearanceMap(grid_with([]), 85, 3.0, (0, 0, 100, 60))
+    edge = np.array([[50.0, 57.5], [98.0, 30.0], [50.0, 1.0], [1.5, 30.0]])
+    assert not c.free(edge).any() and c.free(edge, clearance=False).all()
+    assert not any(c.free_point(x, y) for x, y in edge.tolist())
+    assert c.free(np.array([[50.0, 56.0], [96.0, 30.0]])).all()
+    assert not c.widened(5.0).free(np.array([[50.0, 56.0]]))[0]
+    # off the grid but inside the bounds: the same rule
+    wider = ClearanceMap(grid_with([]), 85, 3.0, (-20, -20, 120, 80))
+    off = np.array([[110.0, 30.0], [118.0, 30.0], [50.0, -18.0], [50.0, 70.0]])
+    assert wider.free(off).tolist() == [True, False, False, True]
+    assert [wider.free_point(x, y) for x, y in off.tolist()] == [True, False, False, True]
+    # a wall run to the bound, its end 4 m short of the other: no way round it
+    closed = ClearanceMap(grid_with([(45.0, 0.0, 55.0, 56.0)]), 85, 3.0, (0, 0, 100, 60))
+    xy, edges = build_prm(closed, 400, 10, seed=7, edge_step_m=0.5)
+    roadmap = Roadmap(xy, edges, 0.5, 8)
+    roadmap.update(closed)
+    assert roadmap.shortest(np.array([20.0, 20.0]), np.array([80.0, 20.0])) is None
+
+
 def test_the_one_point_check_agrees_with_the_array_check_everywhere():
     # OMPL's validity checker (plain floats) and the roadmap's edge checks (numpy) must agree, or
     # a roadmap edge would be grown through a cell that its check then calls blocked
@@ -459,14 +482,16 @@ def _planned_path(sigma_m: float, occupancy, goal, pose):
 
 
 def test_the_clearance_grows_with_the_position_uncertainty():
-    # a wall with an 8 m passage on the south edge (short) and a 20 m one in the north (long)
-    occupancy = grid_with([(45.0, 8.0, 55.0, 40.0)])
-    sure, _, sure_path = _planned_path(0.05, occupancy, (80.0, 4.0), (20.0, 4.0))
-    lost, _, lost_path = _planned_path(3.0, occupancy, (80.0, 4.0), (20.0, 4.0))
+    # a wall with a 14 m passage along the south bound (short) and a 24 m one along the north
+    # bound (long); the bounds keep the clearance as the wall does
+    occupancy = grid_with([(45.0, 14.0, 55.0, 36.0)])
+    sure, _, sure_path = _planned_path(0.05, occupancy, (80.0, 10.0), (20.0, 10.0))
+    lost, _, lost_path = _planned_path(3.0, occupancy, (80.0, 10.0), (20.0, 10.0))
     assert sure.clearance_levels() == [3.25, 3.0]  # 3 m + 2 sigma, rounded up to 0.25 m
     assert lost.clearance_levels() == [8.0, 5.5, 3.0]  # capped at planner.clearance_max_m
-    assert max(y for _, y in sure_path) < 8.0  # sure of itself: through the short passage
-    assert max(y for _, y in lost_path) > 40.0  # unsure: the wide one, 8 m off the wall
+    assert max(y for _, y in sure_path) < 14.0  # sure of itself: through the short passage
+    assert min(y for _, y in sure_path) > 3.0  # ... the clearance off the bound
+    assert max(y for _, y in lost_path) > 36.0  # unsure: the wide one, 8 m off the wall
     assert lost.clearance.clearance_m == 8.0
 
 

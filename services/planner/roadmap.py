@@ -31,7 +31,12 @@ Cells = tuple[np.ndarray, np.ndarray]  # (flat cell index or -1, inside-the-boun
 
 class ClearanceMap:
     """Where the vehicle may be: inside the bounds, farther than the clearance from every cell of
-    the occupancy grid that is likely occupied. Cells never observed count as free.
+    the occupancy grid that is likely occupied and from the bounds themselves. Cells never
+    observed count as free.
+
+    The bounds are the operating area: the world beyond them is unknown (a structure the world
+    cuts at its edge goes on past it), so a path keeps the clearance from them as from a wall,
+    and only the vehicle's and the goal's own surroundings (`segment_free`) may come closer.
 
     With `reach_m`, the distance to the nearest obstacle is kept only up to it (farther cells
     hold `reach_m`), which is all a clearance up to `reach_m` minus half a cell's diagonal
@@ -59,7 +64,25 @@ class ClearanceMap:
             self.blocked = self.distance <= threshold
         else:
             self.blocked = np.zeros_like(self.obstacle)
+        self.blocked |= self._near_bounds(threshold)
         self._occupancy, self._occupied_percent = occupancy, occupied_percent
+
+    def _near_bounds(self, threshold: float) -> np.ndarray:
+        """Per cell: its centre lies outside the bounds or within `threshold` of them (the rule
+        for walls: any part of the cell may lie within the clearance)."""
+        x0, y0, x1, y1 = self.bounds
+        rows, cols = self.shape
+        cx = self.origin[0] + (np.arange(cols) + 0.5) * self.res
+        cy = self.origin[1] + (np.arange(rows) + 0.5) * self.res
+        return ((np.minimum(cy - y0, y1 - cy) <= threshold)[:, None]
+                | (np.minimum(cx - x0, x1 - cx) <= threshold)[None, :])
+
+    def _inside_margin(self, xy: np.ndarray) -> np.ndarray:
+        """Per point (N, 2) off the grid: farther than the clearance inside the bounds."""
+        x0, y0, x1, y1 = self.bounds
+        c = self.clearance_m
+        return ((xy[:, 0] > x0 + c) & (xy[:, 0] < x1 - c)
+                & (xy[:, 1] > y0 + c) & (xy[:, 1] < y1 - c))
 
     def _distance(self, obstacle: np.ndarray) -> np.ndarray:
         """Metres from each cell's centre to the nearest obstacle cell's (at most reach_m)."""
@@ -136,9 +159,14 @@ class ClearanceMap:
         `cells`: what `cells(xy)` gave on a map of the same `lattice` and bounds."""
         flat, in_bounds = self.cells(xy) if cells is None else cells
         grid = (self.blocked if clearance else self.obstacle).reshape(-1)
+        on_grid = flat >= 0
         hit = np.zeros(len(flat), dtype=bool)
-        hit[flat >= 0] = grid[flat[flat >= 0]]
-        return in_bounds & ~hit
+        hit[on_grid] = grid[flat[on_grid]]
+        free = in_bounds & ~hit
+        off = ~on_grid & in_bounds
+        if clearance and off.any():  # the grid's cells hold the bounds' clearance, not these
+            free[off] = self._inside_margin(np.asarray(xy, dtype=float).reshape(-1, 2)[off])
+        return free
 
     @cached_property
     def state_free(self) -> Callable[[Any], bool]:
@@ -146,6 +174,7 @@ class ClearanceMap:
         validity checker (a mission's roadmap asks it some 750,000 times): plain Python floats
         and nested lists, none of numpy's scalars, which cost several times more per use."""
         x0, y0, x1, y1 = (float(v) for v in self.bounds)
+        c = self.clearance_m
         ox, oy, res = float(self.origin[0]), float(self.origin[1]), self.res
         rows, cols = self.shape
         blocked = self.blocked.tolist()
@@ -158,7 +187,7 @@ class ClearanceMap:
             i, j = floor((y - oy) / res), floor((x - ox) / res)
             if 0 <= i < rows and 0 <= j < cols:
                 return not blocked[i][j]
-            return True
+            return x0 + c < x < x1 - c and y0 + c < y < y1 - c
 
         return free
 
