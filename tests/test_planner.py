@@ -12,7 +12,7 @@ from scipy.sparse.csgraph import dijkstra
 
 from vmnav.services.planner import actions as act
 from vmnav.services.planner.astar import Graph
-from vmnav.services.planner.core import Planner, occupied_points
+from vmnav.services.planner.core import Current, Planner, occupied_points
 from vmnav.services.planner.failures import (
     GoalOccupied,
     GoalOutsideMap,
@@ -434,6 +434,40 @@ def test_a_goal_within_the_clearance_of_a_wall_is_approached_not_refused():
     q = small_planner("sd")
     q.step(0, planner_inbox((40.0, 20.0), (25.0, 22.0), grid_with([WALL])))
     assert q.current is not None and not q.current.goal_within_clearance
+
+
+def _pose(t_ns, xy):
+    return [Envelope.wrap(topics.SLAM_POSE, t_ns, PoseEstimate(
+        x_m=xy[0], y_m=xy[1], yaw_rad=0.0, covariance=tuple(np.eye(3).reshape(-1) * 0.01)))]
+
+
+def _paths(out):
+    return [e.decode() for e in out if e.topic == topics.PATH]
+
+
+def test_a_waypoint_the_path_starts_beside_is_reached_on_the_way_back():
+    # a path out of a corner may double back past its own waypoint (seen in a narrow gap: 25 m
+    # along, the waypoint lay 2.5 m from the vehicle, and it replanned at every tick until
+    # planner.max_replans): it counts as reached only once the vehicle has been farther away
+    p = small_planner("sd")
+    _paths(p.step(0, planner_inbox((80.0, 20.0), (20.0, 20.0), grid_with([WALL]))))
+    first = p.replans
+    out_and_back = np.array([[20.0, 20.0], [30.0, 20.0], [30.0, 22.0], [21.0, 22.0]])
+    p.current = Current(np.array([21.0, 22.0]), out_and_back, final=False, left=False)
+    for k, xy in enumerate([(20.0, 20.0), (22.0, 20.0), (25.0, 20.0), (30.0, 21.0)]):
+        assert _paths(p.step((k + 1) * 100_000_000, _pose(0, xy))) == []
+    (path,) = _paths(p.step(500_000_000, _pose(0, (22.0, 22.0))))
+    assert path.trigger == "waypoint" and p.replans == first + 1
+
+
+def test_a_waypoint_within_the_tolerance_all_along_is_reached_at_once():
+    # ... and a path that never leaves the tolerance (an action nearer than it) is not waited on
+    cfg = PlannerConfig(roadmap_milestones=300, strategy="sd", d_sd_m=2.0)
+    p = Planner("planner", cfg, make_strategy("sd", 3.0, 0.5), (0, 0, 100, 60), 0)
+    (first,) = _paths(p.step(0, planner_inbox((80.0, 20.0), (20.0, 20.0), grid_with([WALL]))))
+    assert not first.final and p.current.left
+    (path,) = _paths(p.step(100_000_000, _pose(0, (20.5, 20.0))))
+    assert path.trigger == "waypoint"
 
 
 def test_planner_fails_after_too_many_replans():

@@ -15,8 +15,9 @@ virtual map; `em`: the SLAM graph), it grows the roadmap (once per mission), the
   3. candidate paths: A* from the position through each action's target to the goal;
   4. the strategy scores every candidate over the whole path and picks the best;
   5. the vehicle follows the chosen path to its target (`planner/path`), and the planner replans
-     when the estimate comes within `waypoint_tolerance_m` of it, or when a new occupancy map
-     blocks the path ahead; the last path ends at the goal.
+     when the estimate comes within `waypoint_tolerance_m` of it (having first been farther:
+     a path may double back past its own waypoint), or when a new occupancy map blocks the
+     path ahead; the last path ends at the goal.
 
 Nothing here reads a clock except for `planner/timing`; the roadmap and the k-means are seeded.
 A replan that cannot go on raises a `PlanningError` (failures.py); the planner publishes it as a
@@ -103,6 +104,10 @@ class Current:
     path: np.ndarray  # what the vehicle follows: from the replan's position to the waypoint
     final: bool  # the waypoint is the goal
     goal_within_clearance: bool = False  # planned to a goal within the clearance of a wall
+    # the estimate has been farther than planner.waypoint_tolerance_m from the waypoint since
+    # the replan: a path that doubles back (out of a corner, round a wall's end) may start
+    # within the tolerance of its own waypoint, which is then reached on the way back only
+    left: bool = True
 
 
 def _xy(p: np.ndarray) -> str:
@@ -263,8 +268,14 @@ class Planner:
             return "blocked"
         if self.current.final:
             return ""
-        near = float(np.hypot(*(here - self.current.waypoint))) <= self.cfg.waypoint_tolerance_m
+        near = self._near(here, self.current.waypoint)
+        if not self.current.left:
+            self.current.left = not near
+            return ""
         return "waypoint" if near else ""
+
+    def _near(self, here: np.ndarray, waypoint: np.ndarray) -> bool:
+        return float(np.hypot(*(here - waypoint))) <= self.cfg.waypoint_tolerance_m
 
     def _replan(self, t_ns: int, trigger: str, out: list[Envelope]) -> None:
         cfg = self.cfg
@@ -280,8 +291,13 @@ class Planner:
                 scored = self.strategy.score([o.path for o in options], beliefs)
         best = choose(scored)
         chosen = options[best]
-        self.current = Current(np.array(chosen.action.xy), chosen.followed, chosen.final,
-                               within)
+        here = np.array([self.pose.x_m, self.pose.y_m])
+        waypoint = np.array(chosen.action.xy)
+        # (a path that never leaves the tolerance, shorter than it, is reached at once as ever)
+        inside = np.hypot(*(polyline_samples(chosen.followed, cfg.edge_step_m) - waypoint).T)
+        self.current = Current(waypoint, chosen.followed, chosen.final, within,
+                               left=not self._near(here, waypoint)
+                               or bool(inside.max() <= cfg.waypoint_tolerance_m))
         if chosen.action.kind == "pr":
             self.visited.append(np.array(chosen.action.xy))
         self.replans += 1
