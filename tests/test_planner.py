@@ -218,6 +218,28 @@ def test_shortest_path_goes_around_the_wall_and_replans_when_blocked(prm):
     assert roadmap.shortest(start, goal) is None
 
 
+def test_a_route_is_joined_at_the_farthest_milestone_the_vehicle_reaches_straight():
+    # the vehicle in a gap's mouth links only to its nearest milestone, behind it; the route
+    # then comes back past the vehicle and through the gap: it is joined beyond instead
+    walls = grid_with([(0.0, 28.0, 45.0, 32.0), (55.0, 28.0, 100.0, 32.0)])
+    behind, beyond = (50.0, 15.0), (50.0, 40.0)
+    roadmap = Roadmap(np.array([behind, beyond]), np.array([[0, 1]]), 0.5, 1)
+    roadmap.update(ClearanceMap(walls, 85, 3.0, (0, 0, 100, 60)))
+    here, goal = np.array([50.0, 22.0]), np.array([80.0, 50.0])
+    route = roadmap.shortest(here, goal, p_clearance=False)
+    assert route is not None
+    np.testing.assert_allclose(route.points, [here, beyond, goal])
+    assert route.length_m == pytest.approx(18.0 + math.hypot(30.0, 10.0))
+    # the farthest it reaches: not the milestone beyond the gap, which a wall hides
+    west, mouth = (35.0, 15.0), (50.0, 20.0)
+    roadmap = Roadmap(np.array([west, mouth, beyond]), np.array([[0, 1], [1, 2]]), 0.5, 1)
+    roadmap.update(ClearanceMap(walls, 85, 3.0, (0, 0, 100, 60)))
+    here = np.array([30.0, 20.0])
+    route = roadmap.shortest(here, goal, p_clearance=False)
+    assert route is not None
+    np.testing.assert_allclose(route.points, [here, mouth, beyond, goal])
+
+
 def test_algorithm_1_picks_the_candidates_closest_to_the_path_with_separation():
     sd = np.array([[0.0, 0.0], [100.0, 0.0]])
     centres = np.array([[30.0, 20.0], [70.0, -40.0]])

@@ -396,4 +396,18 @@ class Roadmap:
         if found is None:
             return None
         nodes, cost = found
-        return Route(np.vstack([p, self.xy[nodes], q]), cost)
+        return self._joined_ahead(np.vstack([p, self.xy[nodes], q]), cost, p_clearance)
+
+    def _joined_ahead(self, points: np.ndarray, cost: float, p_clearance: bool) -> Route:
+        """The route from p joined at the farthest of its vertices that p reaches straight.
+
+        p links only to its `connect_neighbors` nearest milestones, so a route may leave to one
+        of them and come back past p (out of a gap's mouth to a milestone behind the vehicle,
+        then through the gap): 25 m along such a route, the place a shortest-distance action
+        aims for lay beside the vehicle at every replan, and it never went through."""
+        assert self.map is not None
+        for j in range(len(points) - 2, 1, -1):  # the milestones after the first (q: checked)
+            if self.map.segment_free(points[0], points[j], self.step, p_clearance):
+                kept = np.vstack([points[:1], points[j:]])
+                return Route(kept, float(np.hypot(*np.diff(kept, axis=0).T).sum()))
+        return Route(points, cost)
