@@ -23,7 +23,9 @@ pytestmark = pytest.mark.slow
 @pytest.fixture(scope="module")
 def em_missions(prior, tmp_path_factory):  # noqa: F811
     tmp = tmp_path_factory.mktemp("em")
-    cfg = mission_config(prior, 1, "em", sim_s=400.0)
+    # EM detours (1.1-2.3x SD's distance on the built-in pairs): since the route is joined at
+    # the farthest milestone the vehicle reaches, this one reaches its goal after about 410 s
+    cfg = mission_config(prior, 1, "em", sim_s=600.0)
     return {runner: (launch("mission", graph("mission"), cfg, runner, tmp / f"{runner}.mcap"),
                      tmp / f"{runner}.mcap") for runner in ("inproc", "zenoh")}
 
