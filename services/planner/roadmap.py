@@ -23,7 +23,7 @@ from scipy.spatial import cKDTree
 
 from vmnav.services.planner.astar import Graph
 from vmnav.shared.distance import edt
-from vmnav.shared.geometry import arc_lengths
+from vmnav.shared.geometry import arc_lengths, polyline_length
 from vmnav.shared.messages import OccupancyGrid
 
 Cells = tuple[np.ndarray, np.ndarray]  # (flat cell index or -1, inside-the-bounds mask)
@@ -409,5 +409,5 @@ class Roadmap:
         for j in range(len(points) - 2, 1, -1):  # the milestones after the first (q: checked)
             if self.map.segment_free(points[0], points[j], self.step, p_clearance):
                 kept = np.vstack([points[:1], points[j:]])
-                return Route(kept, float(np.hypot(*np.diff(kept, axis=0).T).sum()))
+                return Route(kept, polyline_length(kept))
         return Route(points, cost)
