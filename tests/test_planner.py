@@ -551,6 +551,35 @@ def test_the_clearance_grows_with_the_position_uncertainty():
     assert lost.clearance.clearance_m == 8.0
 
 
+def _replan_at(p, t_ns, xy, sigma_m, occupancy=None):
+    """One planner step with the estimate at `xy` (and a new occupancy map): the path it plans."""
+    inbox = [Envelope.wrap(topics.SLAM_POSE, t_ns, PoseEstimate(
+        x_m=xy[0], y_m=xy[1], yaw_rad=0.0,
+        covariance=tuple(np.diag([sigma_m ** 2, (sigma_m / 2) ** 2, 1e-4]).reshape(-1))))]
+    if occupancy is not None:
+        inbox.append(Envelope.wrap(topics.SLAM_OCCUPANCY, t_ns, occupancy))
+    (path,) = [e.decode() for e in p.step(t_ns, inbox) if e.topic == topics.PATH]
+    return path
+
+
+def test_the_clearance_narrows_only_where_the_wider_one_gives_no_path():
+    # the world of the test above: unsure, the vehicle takes the wide northern passage; sure of
+    # itself at the first waypoint, it keeps that passage rather than turn back to the short one
+    # (a sigma that rose and fell as the vehicle moved made it shuttle between the two)
+    occupancy = grid_with([(45.0, 14.0, 55.0, 36.0)])
+    p, first, _ = _planned_path(3.0, occupancy, (80.0, 10.0), (20.0, 10.0))
+    assert first.waypoint[1] > 30.0 and p.clearance.clearance_m == 8.0
+    kept = _replan_at(p, 1, first.waypoint, 0.05)
+    assert kept.trigger == "waypoint" and p.clearance_levels() == [3.25, 3.0]
+    assert p.clearance.clearance_m == 8.0 and min(y for _, y in kept.path) > 30.0
+    # where the wider clearance gives no path (a new map closes the northern passage), it
+    # narrows to what the sigma asks
+    closed = grid_with([(45.0, 14.0, 55.0, 60.0)])
+    narrowed = _replan_at(p, 2, first.waypoint, 0.05, closed)
+    assert narrowed.trigger == "blocked" and p.clearance.clearance_m == 3.25, narrowed
+    assert min(y for _, y in narrowed.path) < 14.0
+
+
 def test_a_narrow_passage_is_still_taken_at_a_lower_clearance():
     # one 16 m passage between two walls: 8 m each side does not fit, halfway (5.5 m) does
     walls = grid_with([(45.0, 0.0, 55.0, 40.0), (45.0, 56.0, 55.0, 60.0)])

@@ -325,7 +325,7 @@ class Planner:
         goal = np.array([self.goal.x_m, self.goal.y_m])
         assert self.base is not None
         sd = None
-        for level in self.clearance_levels():
+        for level in self._levels_kept():
             self.clearance = self.base.widened(level)
             self.roadmap.update(self.clearance)
             with watch.time("astar"):
@@ -380,6 +380,19 @@ class Planner:
         levels = [grown, cfg.clearance_m + math.ceil(2 * (grown - cfg.clearance_m)) / 4,
                   cfg.clearance_m]
         return sorted(set(levels), reverse=True)
+
+    def _levels_kept(self) -> list[float]:
+        """`clearance_levels`, but a replan toward the same goal first tries the clearance the
+        last replan kept when that is wider: the clearance narrows only where the wider one gives
+        no path, and widens at once. Otherwise a sigma that rises and falls by a few tenths of a
+        metre as the vehicle moves opens and closes a passage at every replan, and the vehicle
+        shuttles between the routes on either side of it."""
+        levels = self.clearance_levels()
+        if self.current is not None and self.clearance is not None:
+            kept = self.clearance.clearance_m
+            if kept > levels[0]:
+                levels.insert(0, kept)
+        return levels
 
     def _place_revisiting(self, here: np.ndarray, sd_path: np.ndarray) -> list[act.Action]:
         cfg = self.cfg
