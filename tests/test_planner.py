@@ -291,6 +291,25 @@ def test_clustering_loads_without_pandas_and_leaves_it_importable():
     assert out.stdout.split("\n")[:2] == ["[0.5, 8.5]", "(1, 1)"]
 
 
+def test_a_new_planner_has_the_utility_kernel_compiled_before_its_first_replan():
+    """A fresh interpreter: building a planner compiles (or loads) the utility's kernel, so a
+    fresh install's first replan does not count seconds of compiling as utility evaluation."""
+    import subprocess
+    import sys
+
+    code = ("from vmnav.services.planner import utility\n"
+            "from vmnav.services.planner.core import Planner\n"
+            "from vmnav.services.planner.strategies import make_strategy\n"
+            "from vmnav.shared.config import PlannerConfig\n"
+            "assert not utility._terms_kernel.signatures\n"
+            "Planner('planner', PlannerConfig(), make_strategy('sd', 3.0, 0.5), (0, 0, 9, 9), 0)\n"
+            "print(len(utility._terms_kernel.signatures))\n")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
+                         timeout=120)
+    assert out.returncode == 0, out.stderr
+    assert out.stdout.strip() == "1"
+
+
 def test_shortest_distance_actions_along_the_path():
     path = np.array([[0.0, 0.0], [10.0, 0.0], [10.0, 40.0]])
     (a,) = act.shortest_distance_actions(path, 25.0, 1)

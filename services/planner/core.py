@@ -45,7 +45,7 @@ from vmnav.services.planner.failures import (
 )
 from vmnav.services.planner.roadmap import ClearanceMap, Roadmap, build_prm, polyline_samples
 from vmnav.services.planner.strategies import Beliefs, Strategy, choose
-from vmnav.services.planner.utility import CostMap
+from vmnav.services.planner.utility import CostMap, compile_kernel
 from vmnav.shared import graph_feed, occupancy_feed, topics
 from vmnav.shared.bus import Envelope
 from vmnav.shared.config import PlannerConfig
@@ -152,6 +152,7 @@ class Planner:
         self.replans = 0
         self.finished = False
         self._fresh_map = False
+        compile_kernel()  # not in the first replan's utility evaluation time
 
     def set_goal(self, goal: Goal) -> None:
         """Plan to `goal` from now on: what the planner held for a goal before (the path it

@@ -228,5 +228,17 @@ class CostMap:
         return self.terms_of([path], step_m)[0]
 
 
+def compile_kernel() -> None:
+    """Have `_terms_kernel` ready: numba compiles it at its first call (or loads it from its
+    cache beside this file), which on a fresh install takes some seconds that the first replan
+    would otherwise count as utility evaluation. The call is `terms_of`'s own, so its types are
+    those of every later call."""
+    if _terms_kernel.signatures:
+        return
+    s = np.ones((2, 2))
+    CostMap(VirtualMap(0, (0.0, 0.0), 1.0, s, np.zeros_like(s), s)).terms_of(
+        [np.array([[0.5, 0.5], [1.5, 1.5]])], 0.5)
+
+
 def utility(terms: Terms, alpha_per_m: float) -> float:
     return -terms.uncertainty - alpha_per_m * terms.length_m
