@@ -4,6 +4,7 @@ strategies, and the planner's typed failures."""
 from __future__ import annotations
 
 import math
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -291,23 +292,34 @@ def test_clustering_loads_without_pandas_and_leaves_it_importable():
     assert out.stdout.split("\n")[:2] == ["[0.5, 8.5]", "(1, 1)"]
 
 
-def test_a_new_planner_has_the_utility_kernel_compiled_before_its_first_replan():
-    """A fresh interpreter: building a planner compiles (or loads) the utility's kernel, so a
-    fresh install's first replan does not count seconds of compiling as utility evaluation."""
+def test_the_utility_kernel_is_compiled_before_the_first_replan_times_the_utility():
+    """A fresh interpreter: when the first replan times its candidates' utility, the compiled
+    kernel is already there, so a fresh install's first replan does not count seconds of
+    compiling as utility evaluation (nor does start-up: it compiles with the first roadmap)."""
     import subprocess
     import sys
 
-    code = ("from vmnav.services.planner import utility\n"
-            "from vmnav.services.planner.core import Planner\n"
-            "from vmnav.services.planner.strategies import make_strategy\n"
-            "from vmnav.shared.config import PlannerConfig\n"
+    code = ("import sys\n"
+            "sys.path.insert(0, 'tests')\n"
+            "from test_planner import WALL, grid_with, planner_inbox, small_planner\n"
+            "from vmnav.services.planner import utility\n"
+            "p = small_planner('sd')\n"
             "assert not utility._terms_kernel.signatures\n"
-            "Planner('planner', PlannerConfig(), make_strategy('sd', 3.0, 0.5), (0, 0, 9, 9), 0)\n"
-            "print(len(utility._terms_kernel.signatures))\n")
+            "seen = []\n"
+            "class Watched:\n"
+            "    def __init__(self, inner):\n"
+            "        self.inner, self.name = inner, inner.name\n"
+            "        self.requires, self.uses_revisits = inner.requires, inner.uses_revisits\n"
+            "    def score(self, paths, beliefs):\n"
+            "        seen.append(len(utility._terms_kernel.signatures))\n"
+            "        return self.inner.score(paths, beliefs)\n"
+            "p.strategy = Watched(p.strategy)\n"
+            "p.step(0, planner_inbox((80.0, 20.0), (20.0, 20.0), grid_with([WALL])))\n"
+            "print(seen)\n")
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
-                         timeout=120)
+                         timeout=120, cwd=Path(__file__).resolve().parents[1])
     assert out.returncode == 0, out.stderr
-    assert out.stdout.strip() == "1"
+    assert out.stdout.strip() == "[1]"
 
 
 def test_shortest_distance_actions_along_the_path():

@@ -152,7 +152,6 @@ class Planner:
         self.replans = 0
         self.finished = False
         self._fresh_map = False
-        compile_kernel()  # not in the first replan's utility evaluation time
 
     def set_goal(self, goal: Goal) -> None:
         """Plan to `goal` from now on: what the planner held for a goal before (the path it
@@ -214,6 +213,7 @@ class Planner:
         self.clearance = self.base.widened(level)
         if self.roadmap is None:
             self._check_ends()
+            compile_kernel()  # here, not in the first replan's utility evaluation time
             watch = Stopwatch()
             with watch.time("roadmap"):
                 xy, edges = build_prm(self.clearance, cfg.roadmap_milestones,
