@@ -6,6 +6,9 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import subprocess
+import sys
+from pathlib import Path
 
 import gtsam
 import numpy as np
@@ -189,6 +192,34 @@ def test_em_prefers_the_revisit_and_predicts_a_lower_final_uncertainty(params):
     bruce = EmStrategy(dataclasses.replace(params, cells="non-free"))
     e = bruce.evaluate(REVISIT, beliefs)
     assert e.utility == pytest.approx(-e.snapshot.logdet[counted].sum() - 3.0 * e.terms.length_m)
+
+
+def test_compiled_kernels_are_ready_before_the_first_evaluation():
+    """A fresh interpreter: after `compile_kernels` (the planner calls it with its first
+    roadmap), the first evaluation compiles nothing more, so a fresh install's first EM replan
+    does not count compiling as evaluation."""
+    code = ("import sys, dataclasses\n"
+            "sys.path.insert(0, 'tests')\n"
+            "from test_em import chain_graph, occupancy, OPEN_WATER, REVISIT\n"
+            "from vmnav.services.mapper import sci\n"
+            "from vmnav.services.planner.em import EmStrategy\n"
+            "from vmnav.services.planner.service import em_params\n"
+            "from vmnav.services.planner.strategies import Beliefs\n"
+            "from vmnav.shared.config import load_config\n"
+            "def counts():\n"
+            "    return [len(getattr(sci, n).signatures) for n in sorted(dir(sci))\n"
+            "            if hasattr(getattr(sci, n), 'signatures')]\n"
+            "cfg = load_config(slam={'heading_sigma_rad': 0.0})\n"
+            "em = EmStrategy(dataclasses.replace(em_params(cfg), min_points=15))\n"
+            "assert not any(counts())\n"
+            "em.compile_kernels()\n"
+            "warm = counts()\n"
+            "em.score([OPEN_WATER, REVISIT], Beliefs(graph=chain_graph(), occupancy=occupancy()))\n"
+            "print(any(warm), warm == counts())\n")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
+                         timeout=120, cwd=Path(__file__).resolve().parents[1])
+    assert out.returncode == 0, out.stderr
+    assert out.stdout.split() == ["True", "True"]
 
 
 def test_incremental_map_equals_a_full_rebuild(params):

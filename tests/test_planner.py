@@ -322,6 +322,27 @@ def test_the_utility_kernel_is_compiled_before_the_first_replan_times_the_utilit
     assert out.stdout.strip() == "[1]"
 
 
+def test_a_strategy_compiles_its_kernels_before_the_first_replan_scores():
+    calls = []
+
+    class Compiling:  # a strategy with kernels of its own, as em has
+        def __init__(self, inner):
+            self.inner, self.name = inner, inner.name
+            self.requires, self.uses_revisits = inner.requires, inner.uses_revisits
+
+        def compile_kernels(self):
+            calls.append("compile")
+
+        def score(self, paths, beliefs):
+            calls.append("score")
+            return self.inner.score(paths, beliefs)
+
+    p = small_planner("sd")
+    p.strategy = Compiling(p.strategy)
+    p.step(0, planner_inbox((80.0, 20.0), (20.0, 20.0), grid_with([WALL])))
+    assert calls == ["compile", "score"]
+
+
 def test_shortest_distance_actions_along_the_path():
     path = np.array([[0.0, 0.0], [10.0, 0.0], [10.0, 40.0]])
     (a,) = act.shortest_distance_actions(path, 25.0, 1)

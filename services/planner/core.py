@@ -214,6 +214,9 @@ class Planner:
         if self.roadmap is None:
             self._check_ends()
             compile_kernel()  # here, not in the first replan's utility evaluation time
+            compile_strategy = getattr(self.strategy, "compile_kernels", None)
+            if compile_strategy is not None:  # a strategy's own (em's map builder)
+                compile_strategy()
             watch = Stopwatch()
             with watch.time("roadmap"):
                 xy, edges = build_prm(self.clearance, cfg.roadmap_milestones,

@@ -273,6 +273,19 @@ class EmStrategy:
         self._map: IncrementalMap | None = None
         self._base: Snapshot | None = None
 
+    def compile_kernels(self) -> None:
+        """Have the virtual-map builder's compiled kernels ready (numba compiles them at their
+        first call, or loads them from its cache): the planner calls this before its first
+        replan, so that a fresh install's first evaluation does not count compiling. A map of
+        a few cells is built and updated by the code the evaluations use, so the kernels get
+        the types of every later call; nothing of it is kept."""
+        occupancy = OccupancyGrid(0, (0.0, 0.0), 1.0, np.zeros((8, 8), np.int8))
+        grid = Grid.of(occupancy, self.p.vmap)
+        scratch = IncrementalMap(grid, self.p.vmap, self.p.marginal_tolerance)
+        covs = np.tile(np.eye(3) * 0.01, (2, 1, 1))
+        base = scratch.build([0], [(1.0, 4.0, 0.0)], covs[:1])
+        scratch.update(base, [0, 1], [(1.5, 4.0, 0.0), (2.0, 4.0, 0.0)], covs)
+
     # -- inputs, kept while they stay the same
 
     def _prepare(self, beliefs: Beliefs) -> tuple[Propagator, Snapshot]:
