@@ -27,6 +27,15 @@ def run_cli(*args: str, timeout: float = 120, check: bool = False,
     return proc
 
 
+def fresh_python(code: str, timeout: float = 120) -> str:
+    """Run `code` in a fresh interpreter at the repo root (nothing imported or compiled yet; the
+    tests package importable); its stdout, or an AssertionError with its stderr."""
+    proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
+                          timeout=timeout, cwd=Path(__file__).resolve().parents[1])
+    assert proc.returncode == 0, proc.stderr
+    return proc.stdout
+
+
 def toy_config(seed: int = 0, sim_s: float = 8.0, **toy: object) -> VmnavConfig:
     return load_config(run={"seed": seed, "max_sim_time_s": sim_s}, toy=toy)
 

@@ -6,9 +6,6 @@ from __future__ import annotations
 
 import dataclasses
 import math
-import subprocess
-import sys
-from pathlib import Path
 
 import gtsam
 import numpy as np
@@ -21,6 +18,8 @@ from vmnav.services.planner.service import em_params
 from vmnav.services.planner.strategies import Beliefs, choose
 from vmnav.shared.config import load_config
 from vmnav.shared.messages import Factor, OccupancyGrid, PoseGraph
+
+from .conftest import fresh_python
 
 X = gtsam.symbol_shorthand.X
 WALL_Y = 50.0
@@ -199,8 +198,7 @@ def test_compiled_kernels_are_ready_before_the_first_evaluation():
     roadmap), the first evaluation compiles nothing more, so a fresh install's first EM replan
     does not count compiling as evaluation."""
     code = ("import sys, dataclasses\n"
-            "sys.path.insert(0, 'tests')\n"
-            "from test_em import chain_graph, occupancy, OPEN_WATER, REVISIT\n"
+            "from tests.test_em import chain_graph, occupancy, OPEN_WATER, REVISIT\n"
             "from vmnav.services.mapper import sci\n"
             "from vmnav.services.planner.em import EmStrategy\n"
             "from vmnav.services.planner.service import em_params\n"
@@ -216,10 +214,7 @@ def test_compiled_kernels_are_ready_before_the_first_evaluation():
             "warm = counts()\n"
             "em.score([OPEN_WATER, REVISIT], Beliefs(graph=chain_graph(), occupancy=occupancy()))\n"
             "print(any(warm), warm == counts())\n")
-    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
-                         timeout=120, cwd=Path(__file__).resolve().parents[1])
-    assert out.returncode == 0, out.stderr
-    assert out.stdout.split() == ["True", "True"]
+    assert fresh_python(code).split() == ["True", "True"]
 
 
 def test_incremental_map_equals_a_full_rebuild(params):

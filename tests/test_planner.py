@@ -4,7 +4,6 @@ strategies, and the planner's typed failures."""
 from __future__ import annotations
 
 import math
-from pathlib import Path
 
 import numpy as np
 import pytest
@@ -36,6 +35,8 @@ from vmnav.shared.bus import Envelope
 from vmnav.shared.config import PlannerConfig
 from vmnav.shared.errors import ConfigError, VmnavError
 from vmnav.shared.messages import Goal, OccupancyGrid, PoseEstimate, VirtualMap
+
+from .conftest import fresh_python
 
 
 def random_graph(seed: int, n: int = 300, radius: float = 14.0):
@@ -274,9 +275,6 @@ def test_clusters_of_occupied_cells():
 def test_clustering_loads_without_pandas_and_leaves_it_importable():
     """A fresh interpreter: scikit-learn loads with pandas hidden, k-means runs, and pandas
     imports afterwards (a scikit-learn that needed pandas would fail here)."""
-    import subprocess
-    import sys
-
     code = ("import sys\n"
             "from vmnav.services.planner.actions import cluster_centres, import_clustering\n"
             "import_clustering()\n"
@@ -286,22 +284,14 @@ def test_clustering_loads_without_pandas_and_leaves_it_importable():
             "print(sorted(round(float(v), 3) for v in c[:, 1]))\n"
             "import pandas\n"
             "print(pandas.DataFrame({'a': [1]}).shape)\n")
-    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
-                         timeout=120)
-    assert out.returncode == 0, out.stderr
-    assert out.stdout.split("\n")[:2] == ["[0.5, 8.5]", "(1, 1)"]
+    assert fresh_python(code).split("\n")[:2] == ["[0.5, 8.5]", "(1, 1)"]
 
 
 def test_the_utility_kernel_is_compiled_before_the_first_replan_times_the_utility():
     """A fresh interpreter: when the first replan times its candidates' utility, the compiled
     kernel is already there, so a fresh install's first replan does not count seconds of
     compiling as utility evaluation (nor does start-up: it compiles with the first roadmap)."""
-    import subprocess
-    import sys
-
-    code = ("import sys\n"
-            "sys.path.insert(0, 'tests')\n"
-            "from test_planner import WALL, grid_with, planner_inbox, small_planner\n"
+    code = ("from tests.test_planner import WALL, grid_with, planner_inbox, small_planner\n"
             "from vmnav.services.planner import utility\n"
             "p = small_planner('sd')\n"
             "assert not utility._terms_kernel.signatures\n"
@@ -316,10 +306,7 @@ def test_the_utility_kernel_is_compiled_before_the_first_replan_times_the_utilit
             "p.strategy = Watched(p.strategy)\n"
             "p.step(0, planner_inbox((80.0, 20.0), (20.0, 20.0), grid_with([WALL])))\n"
             "print(seen)\n")
-    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
-                         timeout=120, cwd=Path(__file__).resolve().parents[1])
-    assert out.returncode == 0, out.stderr
-    assert out.stdout.strip() == "[1]"
+    assert fresh_python(code).strip() == "[1]"
 
 
 def test_a_strategy_compiles_its_kernels_before_the_first_replan_scores():
