@@ -197,7 +197,7 @@ def test_compiled_kernels_are_ready_before_the_first_evaluation():
     """A fresh interpreter: after `compile_kernels` (the planner calls it with its first
     roadmap), the first evaluation compiles nothing more, so a fresh install's first EM replan
     does not count compiling as evaluation."""
-    code = ("import sys, dataclasses\n"
+    code = ("import dataclasses\n"
             "from tests.test_em import chain_graph, occupancy, OPEN_WATER, REVISIT\n"
             "from vmnav.services.mapper import sci\n"
             "from vmnav.services.planner.em import EmStrategy\n"
