@@ -206,13 +206,8 @@ class Slam:
             self.backend.add(Factor(kind="odometry", keys=(key - 1, key),
                                     measurement=_pose(odometry), covariance=_cov9(self._odo_cov)))
             self._sequential_match(key, odometry)
-        if cfg.heading_sigma_rad > 0:
-            # optional (off in the paper's model): the IMU's heading is absolute; without it
-            # the graph's heading variance random-walks with the odometry's between loops
-            big = 1e6
-            self.backend.add(Factor(kind="prior", keys=(key,), measurement=_pose(dr),
-                                    covariance=_cov9(np.diag([big, big,
-                                                              cfg.heading_sigma_rad**2]))))
+        for factor in self._absolute_factors(kf):
+            self.backend.add(factor)
         for loop in loops:
             self.backend.add(Factor(kind="loop", keys=(loop.j, loop.i),
                                     measurement=_pose(loop.z),
@@ -239,6 +234,16 @@ class Slam:
             self._refresh_marginals(key - cfg.marginals_recent)
         self.loops.propose(key, self)
         return kf
+
+    def _absolute_factors(self, kf: Keyframe) -> list[Factor]:
+        """Unary factors on keyframe `kf` beyond the start's prior: none in the paper's model."""
+        if self.cfg.heading_sigma_rad <= 0:
+            return []
+        # optional (off in the paper's model): the IMU's heading is absolute; without it the
+        # graph's heading variance random-walks with the odometry's between loops
+        big = 1e6
+        return [Factor(kind="prior", keys=(kf.key,), measurement=_pose(kf.dr),
+                       covariance=_cov9(np.diag([big, big, self.cfg.heading_sigma_rad**2])))]
 
     # -- what loop closure reads (services/slam/loops.py GraphView)
 

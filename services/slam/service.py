@@ -3,6 +3,8 @@ over the operating area of the mission's world."""
 
 from __future__ import annotations
 
+from typing import Any
+
 from vmnav.services.slam.core import Slam
 from vmnav.services.slam.ekf import DeadReckoning
 from vmnav.services.slam.loops import LoopCloser, LoopParams
@@ -13,6 +15,11 @@ from vmnav.shared.world import load_world
 
 
 def make(name: str, ctx: RunContext) -> Slam:
+    return build(name, ctx)
+
+
+def build(name: str, ctx: RunContext, kind: type[Slam] = Slam, **kwargs: Any) -> Slam:
+    """The SLAM service of class `kind` (Slam or a subclass, with its own `kwargs`)."""
     cfg = ctx.config.slam
     world = load_world(ctx.config.mission.world)  # the launch point and the operating area
     start = (world.start.x_m, world.start.y_m, world.start.yaw_rad)
@@ -22,7 +29,7 @@ def make(name: str, ctx: RunContext) -> Slam:
     occupancy = DeformableOccupancy((x0 - m, y0 - m, x1 + m, y1 + m), cfg.occupancy_resolution_m,
                                     cfg.occupancy_hit, cfg.occupancy_miss, cfg.occupancy_clamp)
     loops = LoopCloser(LoopParams.from_config(cfg, ctx.config.sim.sonar))
-    slam = Slam(name, cfg, dr, occupancy, loops)
+    slam = kind(name, cfg, dr, occupancy, loops, **kwargs)
     if ctx.config.mission.prior is not None:
         prior = load_prior(ctx.config.mission.prior)
         slam.load_prior(prior.graph, prior.scans)
