@@ -64,6 +64,10 @@ def run(
     config: Annotated[Path | None, typer.Option(help="TOML or JSON config for every run "
                                                 "\\[default: none, the built-in defaults]")]
     = None,
+    explore_config: Annotated[Path | None, typer.Option(
+        help="TOML or JSON file whose values replace --config's in the explorations only "
+             "(say `\\[services] slam = \"vmnav.services.slam.oracle:make\"`: priors with a "
+             "true-pose fix per keyframe) \\[default: none]")] = None,
     retry_errors: Annotated[bool, typer.Option(help="run again the trials whose row is an "
                                                "error (not a failed mission)")] = False,
 ) -> None:
@@ -101,7 +105,8 @@ def run(
     if len(refs) != len(env_list):
         raise ExperimentError(f"--envs {envs!r}: two envs share a name")
     grid = Grid(env_list, goal_list, planner_list, tuple(range(trials)), seed_list)
-    settings = make_settings(list(env_list), max_sim_time, explore_sim_time, config)
+    settings = make_settings(list(env_list), max_sim_time, explore_sim_time, config,
+                             explore_config)
     open_out_dir(out_dir, settings)
     save_worlds(out_dir, list(env_list))
     todo = len(grid.trials()) - len(done_keys(out_dir, retry_errors) & {

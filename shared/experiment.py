@@ -83,6 +83,8 @@ class Settings:
     explore_sim_s: float
     config: dict[str, Any]  # the resolved vmnav config the missions start from
     worlds: dict[str, str]  # name -> sha256 of the world file's text
+    # the resolved config of the explorations where it is not `config` (--explore-config)
+    explore_config: dict[str, Any] | None = None
 
     def to_json(self) -> dict[str, Any]:
         return asdict(self)
@@ -141,13 +143,16 @@ def check_planners(planners: list[str]) -> None:
 
 
 def make_settings(envs: list[str], mission_sim_s: float, explore_sim_s: float,
-                  config: Path | None) -> Settings:
-    from vmnav.shared.config import load_config
+                  config: Path | None, explore_config: Path | None = None) -> Settings:
+    """`explore_config`: a file whose values replace `config`'s in the explorations only."""
+    from vmnav.shared.config import load_config, with_file
 
     cfg = load_config(config)
     worlds = {env_name(e): hashlib.sha256(world_text(e).encode()).hexdigest()
               for e in envs}
-    return Settings(mission_sim_s, explore_sim_s, json.loads(cfg.to_json()), worlds)
+    explore = (json.loads(with_file(cfg, explore_config).to_json())
+               if explore_config is not None else None)
+    return Settings(mission_sim_s, explore_sim_s, json.loads(cfg.to_json()), worlds, explore)
 
 
 # ---------------------------------------------------------------------------------------------
@@ -186,16 +191,18 @@ def open_out_dir(out: Path, settings: Settings) -> None:
                 from None
         # the grid may grow by an env: only the worlds both know must be the same files
         common = set(theirs.get("worlds", {})) & set(mine.get("worlds", {}))
-        differ = _differences(
-            {**theirs, "worlds": {k: theirs["worlds"][k] for k in common},
-             "config": _outcome_config(theirs.get("config", {}))},
-            {**mine, "worlds": {k: mine["worlds"][k] for k in common},
-             "config": _outcome_config(mine.get("config", {}))})
+        def outcome(s: dict[str, Any]) -> dict[str, Any]:
+            explore = s.get("explore_config")
+            return {**s, "worlds": {k: s["worlds"][k] for k in common},
+                    "config": _outcome_config(s.get("config", {})),
+                    "explore_config": None if explore is None else _outcome_config(explore)}
+
+        differ = _differences(outcome(theirs), outcome(mine))
         if differ:
             raise ExperimentError(
                 f"{out} holds another experiment (its {', '.join(differ[:3])} differ); use "
-                "another OUT_DIR, or the same --config, --max-sim-time, --explore-sim-time and "
-                "world files")
+                "another OUT_DIR, or the same --config, --explore-config, --max-sim-time, "
+                "--explore-sim-time and world files")
     elif out.exists() and any(p for p in out.iterdir() if not p.name.startswith(".")):
         raise ExperimentError(f"{out} is not empty and holds no {SETTINGS_FILE}: not an "
                               "experiment's directory")
@@ -354,8 +361,12 @@ def cached_file(data: bytes, suffix: str) -> Path:
     return path
 
 
-def _config_file(settings: Settings) -> Path:
-    return cached_file(json.dumps(settings.config, sort_keys=True).encode(), ".json")
+def _config_file(settings: Settings, explore: bool = False) -> Path:
+    """The missions' config as a file; with `explore`, the explorations' one."""
+    config = settings.config
+    if explore and settings.explore_config is not None:
+        config = settings.explore_config
+    return cached_file(json.dumps(config, sort_keys=True).encode(), ".json")
 
 
 def slim_prior(recording: Path, out: Path) -> None:
@@ -393,7 +404,7 @@ def explore_prior(world: WorldRef, seed: int, settings: Settings) -> PriorData:
             wall0 = time.perf_counter()
             summary, _ = run_exploration(world.materialise(), seed, tmp / "explore.mcap",
                                          "inproc", settings.explore_sim_s,
-                                         _config_file(settings))
+                                         _config_file(settings, explore=True))
             summary["wall_s"] = round(time.perf_counter() - wall0, 2)
             slim_prior(tmp / "explore.mcap", tmp / "prior.mcap")
             prior = load_prior(tmp / "prior.mcap")
