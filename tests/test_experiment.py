@@ -378,3 +378,25 @@ def test_summary_reports_every_variant_against_the_baselines():
     assert list(s.index) == ["vm/sd", "vm-heading/sd"]  # vm first, then the others
     assert s.loc["vm-heading/sd", "uncertainty_mean_ratio"] == pytest.approx(2.5 / 3.0)
     assert s.loc["vm/sd", "uncertainty_mean_ratio"] == pytest.approx(2.0 / 3.0)
+
+
+def test_explore_config_changes_the_explorations_only(experiment, tmp_path):
+    """--explore-config: the priors explored with the truth-fixed SLAM (services/slam/oracle.py),
+    the missions with the real one; the OUT_DIR remembers it and refuses another."""
+    out, _ = experiment
+    fixed = tmp_path / "truth-fixed.toml"
+    fixed.write_text('[services]\nslam = "vmnav.services.slam.oracle:make"\n')
+    there = tmp_path / "fixed"
+    grid = [*GRID[:5], "sd", *GRID[6:], "--trials", "1", "--workers", "1"]
+    run_cli("experiment", "run", str(there), *grid, "--explore-config", str(fixed),
+            timeout=600, check=True)
+    summary = json.loads((there / "priors" / "explore-pool-0.json").read_text())
+    real = json.loads((out / "priors" / "explore-pool-0.json").read_text())
+    assert summary["graph_rmse_m"] < 0.1 < real["graph_rmse_m"]
+    settings = json.loads((there / "experiment.json").read_text())["settings"]
+    assert settings["explore_config"]["services"] == {"slam": "vmnav.services.slam.oracle:make"}
+    assert settings["config"]["services"] == {}  # the missions' SLAM is the real one
+    (row,) = read_trials(there).itertuples()
+    assert row.reached
+    _one_line_error(run_cli("experiment", "run", str(there), *grid),
+                    "holds another experiment (its explore_config differ)")

@@ -15,7 +15,7 @@ from vmnav.shared import graph_feed, occupancy_feed, topics
 from vmnav.shared.analysis import slam_report
 from vmnav.shared.config import load_config
 from vmnav.shared.messages import OccupancyGrid, PoseGraph
-from vmnav.shared.prior import read_exploration
+from vmnav.shared.prior import load_prior, read_exploration
 from vmnav.shared.recording import inspect, iter_envelopes, payload_digest
 from vmnav.shared.runs import launch
 from vmnav.shared.wiring import RunContext, build, graph
@@ -445,3 +445,23 @@ def test_loop_audit_of_a_mission_audits_its_own_loops_against_the_priors_truth(l
     table = run_cli("loops", str(path), check=True).stdout
     assert "not audited here" in table and "left out" in table
     assert f"of its {v.keyframes} keyframes, {v.near} passed within" in table
+
+
+def test_the_truth_fixed_slam_leaves_a_prior_on_the_truth(runs, tmp_path):
+    """services/slam/oracle.py: the real SLAM with a true-pose fix per keyframe, swapped in by
+    config; its graph sits on the truth where the real SLAM's does not."""
+    path = tmp_path / "fixed.mcap"
+    cfg = load_config(run={"max_sim_time_s": 90.0}, mission={"world": POOL},
+                      control={"pose_source": "slam/pose"},
+                      services={"slam": "vmnav.services.slam.oracle:make"})
+    launch("explore", graph("explore"), cfg, "inproc", path)
+    fixed, real = slam_report(path), slam_report(runs / "inproc.mcap")
+    assert fixed.keyframes == real.keyframes > 20  # guidance steers on the truth in both
+    assert fixed.graph_rmse_m < 0.1 < real.graph_rmse_m
+    final = load_prior(path).graph
+    fixes = [f for f in final.factors if f.kind == "prior"]
+    assert sorted(k for f in fixes for k in f.keys) == sorted([0, *final.keys])  # start + one each
+    sigma = np.sqrt(np.reshape(fixes[-1].covariance, (3, 3)).diagonal())
+    assert sigma == pytest.approx(cfg.slam.prior_sigmas)
+    ctx = RunContext("t", cfg, ("slam",), None, {})
+    assert topics.SIM_TRUTH in build("slam", ctx).inputs
