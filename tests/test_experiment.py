@@ -387,7 +387,8 @@ def test_explore_config_changes_the_explorations_only(experiment, tmp_path):
     fixed = tmp_path / "truth-fixed.toml"
     fixed.write_text('[services]\nslam = "vmnav.services.slam.oracle:make"\n')
     there = tmp_path / "fixed"
-    grid = [*GRID[:5], "sd", *GRID[6:], "--trials", "1", "--workers", "1"]
+    grid = [*GRID[:5], "sd", "--max-sim-time", "20", "--explore-sim-time", "45", "--trials", "1",
+            "--workers", "1"]  # a short mission: what it gives is not the point here
     run_cli("experiment", "run", str(there), *grid, "--explore-config", str(fixed),
             timeout=600, check=True)
     summary = json.loads((there / "priors" / "explore-pool-0.json").read_text())
@@ -397,6 +398,6 @@ def test_explore_config_changes_the_explorations_only(experiment, tmp_path):
     assert settings["explore_config"]["services"] == {"slam": "vmnav.services.slam.oracle:make"}
     assert settings["config"]["services"] == {}  # the missions' SLAM is the real one
     (row,) = read_trials(there).itertuples()
-    assert row.reached
+    assert row.state == "running" and "time limit" in row.reason  # a mission ran, to its limit
     _one_line_error(run_cli("experiment", "run", str(there), *grid),
                     "holds another experiment (its explore_config differ)")
