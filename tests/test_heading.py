@@ -96,3 +96,59 @@ def test_vm_heading_without_its_parameters_is_a_config_error():
 
     with pytest.raises(ConfigError, match="HeadingParams"):
         make_strategy("vm-heading", 3.0, 0.5)
+
+
+def test_vm_heading_rel_counts_each_cell_above_the_best_of_every_sector():
+    graph, occ = _wall_graph(0.0)
+    params_rel = make_strategy("vm-heading-rel", 3.0, 0.5, heading=PARAMS)
+    assert params_rel.name == "vm-heading-rel" and params_rel.requires == ("slam/graph",)
+    a = np.array([[20.0, 10.0], [20.0, 30.0], [80.0, 30.0], [80.0, 10.0]])
+    paths = [a, a[::-1].copy()]
+    b = Beliefs(graph=graph, occupancy=occ)
+    paper = make_strategy("vm-heading", 3.0, 0.5, heading=PARAMS).score(paths, b)
+    rel = params_rel.score(paths, b)
+    lmin = params_rel.costmap.logdet_min
+    assert lmin == pytest.approx(params_rel.costmap.logdet.min()) and lmin < PRIOR_LOGDET - 5
+    for p, r in zip(paper, rel, strict=True):
+        # exactly vm-heading's utility plus L_min for each crossed cell, never a negative cost
+        assert r.terms.cells == p.terms.cells and r.terms.length_m == p.terms.length_m
+        assert r.utility == pytest.approx(p.utility + p.terms.cells * lmin, rel=1e-12)
+        assert r.terms.uncertainty >= 0.0
+    assert choose(rel) == 0  # still the heading the prior saw the wall from
+
+
+def test_vm_heading_rel_takes_the_shorter_path_on_a_well_localised_prior():
+    # keyframes along y = 20 m both ways, each known to 3 cm: every cell near them is dark in
+    # both headings, the prior a perfect exploration leaves (issue 12, cause 5)
+    sharp = np.diag([1e-3, 1e-3, 1e-5])
+    east = [(float(x), 20.0, 0.0) for x in range(10, 91, 4)]
+    west = [(x, y, math.pi) for x, y, _ in east]
+    graph = _graph(east + west, [sharp] * (2 * len(east)))
+    occ = _occupancy(walls=[(0, 45, 100, 47)])
+    short = np.array([[20.0, 25.0], [80.0, 25.0]])
+    longer = np.array([[20.0, 25.0], [20.0, 21.0], [50.0, 29.0], [80.0, 21.0], [80.0, 25.0]])
+    b = Beliefs(graph=graph, occupancy=occ)
+    rel = make_strategy("vm-heading-rel", 3.0, 0.5, heading=PARAMS).score([short, longer], b)
+    paper = make_strategy("vm-heading", 3.0, 0.5, heading=PARAMS).score([short, longer], b)
+    assert rel[1].terms.cells > rel[0].terms.cells
+    # the paper's sum pays the longer path for its extra dark cells; relative, it never does
+    assert choose(paper) == 1
+    assert choose(rel) == 0
+
+
+def test_the_planner_service_builds_both_heading_strategies_from_the_run_config():
+    from vmnav.services.planner.service import make
+    from vmnav.shared.config import load_config
+    from vmnav.shared.wiring import RunContext
+
+    from .test_mission import POOL
+
+    for name in ("vm-heading", "vm-heading-rel"):
+        cfg = load_config(mission={"world": POOL, "goal": 1},
+                          planner={"strategy": name, "heading_sector_deg": 20.0},
+                          slam={"loop_max_heading_deg": 25.0})
+        planner = make("planner", RunContext("t", cfg, ("planner",)))
+        strategy = planner.strategy
+        assert strategy.name == name and strategy.relative == (name == "vm-heading-rel")
+        assert strategy.params.sector_rad == pytest.approx(math.radians(20.0))
+        assert strategy.params.gate_rad == pytest.approx(math.radians(25.0))

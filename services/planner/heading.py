@@ -19,6 +19,10 @@ heading is at most half a sector further from the keyframes counted than the loo
 path crosses in several headings counts once, at its best. The maps are built once, from the
 first graph and occupancy map the strategy is given (the mapper builds `map/virtual` once too).
 
+`vm-heading-rel` reads the same maps and counts each cell as `vm-rel` does (utility.py), relative
+to the best cell of any sector, L_min, so that length is never a reward on a well-localised prior
+(issue 12, cause 5) while a cell seen in the path's heading still costs less than one that was not.
+
 It is an extension of the paper's method, not the paper's: issue 12 of the project's tracker.
 """
 
@@ -68,15 +72,21 @@ class HeadingCostMap:
                              covs[idx])
             self.logdet[s] = snap.logdet
             self.keyframes[s] = len(idx)
+        self.logdet_min = float(self.logdet.min()) if self.logdet.size else 0.0
 
     def sector_of(self, heading: np.ndarray) -> np.ndarray:
         return np.round(np.mod(heading, 2.0 * np.pi) / self.width).astype(np.int64) % self.sectors
 
-    def terms_of(self, paths: Sequence[np.ndarray], step_m: float) -> list[Terms]:
+    def terms_of(self, paths: Sequence[np.ndarray], step_m: float,
+                 relative: bool = False) -> list[Terms]:
+        """Per path: the sum of its crossed cells' log det, each in the sector it is crossed
+        in (relative: minus L_min, the best cell of every sector), its length and its cells."""
         x, y, pid, lengths, heading = samples_with_headings(paths, step_m)
         inside, cell = grid_cells(x, y, self.origin, self.res, self.shape)
         n = self.shape[0] * self.shape[1]
         cost = self.logdet[self.sector_of(heading[inside]), cell]
+        if relative:
+            cost = cost - self.logdet_min
         key = pid[inside] * n + cell
         # each (path, cell) once, at the lowest cost of the headings it is crossed in
         order = np.lexsort((cost, key))
@@ -90,17 +100,18 @@ class HeadingCostMap:
 
 
 class HeadingVirtualMapStrategy:
-    name = "vm-heading"
     requires: tuple[str, ...] = (topics.SLAM_GRAPH,)
     uses_revisits = True
 
-    def __init__(self, params: HeadingParams) -> None:
+    def __init__(self, params: HeadingParams, relative: bool = False) -> None:
         self.params = params
+        self.relative = relative  # vm-heading-rel
+        self.name = "vm-heading-rel" if relative else "vm-heading"
         self.costmap: HeadingCostMap | None = None
 
     def score(self, paths: Sequence[np.ndarray], beliefs: Beliefs) -> list[Scored]:
         if self.costmap is None:
             assert beliefs.graph is not None and beliefs.occupancy is not None
             self.costmap = HeadingCostMap(beliefs.graph, beliefs.occupancy, self.params)
-        terms = self.costmap.terms_of(paths, self.params.step_m)
+        terms = self.costmap.terms_of(paths, self.params.step_m, self.relative)
         return [Scored(t, utility(t, self.params.alpha_per_m)) for t in terms]

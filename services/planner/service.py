@@ -10,7 +10,12 @@ import numpy as np
 
 from vmnav.services.planner.actions import import_clustering
 from vmnav.services.planner.core import Planner
-from vmnav.services.planner.strategies import STRATEGIES, make_strategy, plugin_strategy
+from vmnav.services.planner.strategies import (
+    HEADING_STRATEGIES,
+    STRATEGIES,
+    make_strategy,
+    plugin_strategy,
+)
 from vmnav.shared.config import VmnavConfig
 from vmnav.shared.wiring import RunContext
 from vmnav.shared.world import load_world
@@ -62,7 +67,7 @@ def make(name: str, ctx: RunContext) -> Planner:
     cfg = ctx.config.planner
     if cfg.strategy in STRATEGIES:
         em = em_params(ctx.config) if cfg.strategy == "em" else None
-        heading = heading_params(ctx.config) if cfg.strategy == "vm-heading" else None
+        heading = heading_params(ctx.config) if cfg.strategy in HEADING_STRATEGIES else None
         strategy = make_strategy(cfg.strategy, cfg.alpha_per_m, cfg.utility_step_m, em,
                                  heading)
     else:

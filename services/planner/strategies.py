@@ -5,7 +5,8 @@
   so that length is never a reward.
 - `vm-heading`: the paper's utility with a virtual map per heading sector (heading.py): a cell
   counts only what keyframes of about the heading the path crosses it in saw, the views a loop
-  closure can match.
+  closure can match. `vm-heading-rel`: the same maps, each cell counted relative to their best
+  cell, as `vm-rel` counts them.
 - `sd`: shortest distance: only the shortest-distance actions, U = - length.
 - `em`: full belief propagation along every candidate (em.py), U = - sum over the map of
   log det Sigma_v' - alpha * length.
@@ -93,7 +94,8 @@ class ShortestDistanceStrategy:
         return [Scored(t, -t.length_m) for t in terms]
 
 
-STRATEGIES = ("vm", "vm-rel", "vm-heading", "sd", "em")
+STRATEGIES = ("vm", "vm-rel", "vm-heading", "vm-heading-rel", "sd", "em")
+HEADING_STRATEGIES = ("vm-heading", "vm-heading-rel")  # they take HeadingParams
 
 
 def known_strategies() -> tuple[str, ...]:
@@ -124,13 +126,13 @@ def make_strategy(name: str, alpha_per_m: float, step_m: float,
                   em: EmParams | None = None, heading: HeadingParams | None = None) -> Strategy:
     if name in ("vm", "vm-rel"):
         return VirtualMapStrategy(alpha_per_m, step_m, relative=name == "vm-rel")
-    if name == "vm-heading":
+    if name in HEADING_STRATEGIES:
         if heading is None:
-            raise ConfigError("planner strategy 'vm-heading' needs its parameters "
+            raise ConfigError(f"planner strategy {name!r} needs its parameters "
                               "(HeadingParams)")
         from vmnav.services.planner.heading import HeadingVirtualMapStrategy
 
-        return HeadingVirtualMapStrategy(heading)
+        return HeadingVirtualMapStrategy(heading, relative=name == "vm-heading-rel")
     if name == "sd":
         return ShortestDistanceStrategy(step_m)
     if name == "em":
