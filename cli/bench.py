@@ -368,7 +368,7 @@ def bench_slam(world: str, laps: int, console: Console) -> dict[str, Any]:
 def bench_planner(worlds: list[str], positions: int, console: Console) -> dict[str, Any]:
     """Per replan, on one core: the wall time of the utility evaluation of all candidates (the
     paper's Table I measure) and of the replan's A* searches, for EM, VM (and vm-rel,
-    vm-heading, whose first replan also builds its maps) and SD,
+    vm-heading and vm-heading-rel, whose first replan also builds their maps) and SD,
     replanning from `positions` points along each world's exploration route to each of its
     three goals, on the world's prior (its occupancy map and virtual map; for EM its graph,
     with the vehicle as a new keyframe tied by odometry to the prior keyframe nearest it)."""
@@ -381,7 +381,7 @@ def bench_planner(worlds: list[str], positions: int, console: Console) -> dict[s
     from vmnav.services.planner.actions import point_along
     from vmnav.services.planner.core import Planner
     from vmnav.services.planner.service import em_params, heading_params
-    from vmnav.services.planner.strategies import make_strategy
+    from vmnav.services.planner.strategies import HEADING_STRATEGIES, make_strategy
     from vmnav.shared import topics
     from vmnav.shared.bus import Envelope
     from vmnav.shared.geometry import polyline_length
@@ -409,11 +409,12 @@ def bench_planner(worlds: list[str], positions: int, console: Console) -> dict[s
                   for s in np.linspace(0, length, positions + 2)[1:-1]]
         graphs = [_graph_with_vehicle(prior.graph, p, heading, cfg) for p, heading in starts]
         results[world.name] = {}
-        for strategy in ("em", "vm", "vm-rel", "vm-heading", "sd"):
+        for strategy in ("em", "vm", "vm-rel", *HEADING_STRATEGIES, "sd"):
             planner = Planner("planner", pc, make_strategy(
                 strategy, pc.alpha_per_m, pc.utility_step_m,
                 em_params(cfg) if strategy == "em" else None,
-                heading_params(cfg) if strategy == "vm-heading" else None), world.bounds_m, 0)
+                heading_params(cfg) if strategy in HEADING_STRATEGIES else None),
+                world.bounds_m, 0)
             utility, cpu, astar, ncand = [], [], [], []
             with threadpool_limits(1):
                 for g in (1, 2, 3):

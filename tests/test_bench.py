@@ -47,7 +47,7 @@ def test_bench_planner_times_utility_and_astar_per_replan(tmp_path):
     assert proc.returncode == 0, proc.stderr
     figures = json.loads(proc.stdout)["pool"]  # stdout is the JSON alone
     # the paper's Table I, and the variants
-    assert set(figures) == {"em", "vm", "vm-rel", "vm-heading", "sd"}
+    assert set(figures) == {"em", "vm", "vm-rel", "vm-heading", "vm-heading-rel", "sd"}
     assert all(row["replans"] == 9 for row in figures.values())  # 3 positions x 3 goals
     assert figures["sd"]["candidates_median"] == 1 < figures["vm"]["candidates_median"]
     assert figures["em"]["candidates_median"] == figures["vm"]["candidates_median"]
