@@ -100,5 +100,6 @@ def write_report(out_dir: Path, dest: Path, console: Console) -> list[Path]:
     if not summary.empty:
         console.print(markdown(summary[["env", "goal", "pair", "pairs", "uncertainty_mean_ratio",
                                         "uncertainty_mean_lo", "uncertainty_mean_hi",
-                                        "rmse_m_ratio", "rmse_m_lo", "rmse_m_hi"]]))
+                                        "uncertainty_final_ratio", "rmse_m_ratio", "rmse_m_lo",
+                                        "rmse_m_hi", "distance_m_ratio"]]))
     return written

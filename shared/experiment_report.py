@@ -12,7 +12,9 @@ import numpy as np
 from vmnav.shared.rng import rng_for
 
 PAIR_KEYS = ("prior_seed", "seed")  # what two planners' trials share when they are paired
-METRICS = ("uncertainty_mean", "rmse_m")
+# the ratios the summary reports (the experiment issue's evidence: mean and final
+# det(Sigma)^(1/3), RMSE, distance), each over the trials both planners reached
+METRICS = ("uncertainty_mean", "uncertainty_final", "rmse_m", "distance_m")
 
 
 @dataclass(frozen=True)

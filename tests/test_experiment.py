@@ -157,6 +157,7 @@ def test_report_draws_figures_and_tables_from_the_tables(experiment, tmp_path):
     assert summary.uncertainty_mean_ratio[0] == pytest.approx(
         vm.uncertainty_mean.mean() / sd.uncertainty_mean.mean())
     assert summary.rmse_m_lo[0] <= summary.rmse_m_ratio[0] <= summary.rmse_m_hi[0]
+    assert summary.distance_m_ratio[0] == pytest.approx(vm.distance_m.mean() / sd.distance_m.mean())
     assert "vm/sd" in proc.stderr
 
 
@@ -213,10 +214,14 @@ def test_summary_pairs_trials_by_seed_and_skips_the_unreached():
         for planner, u in (("vm", 1.0), ("sd", 2.0)):
             rows.append({"env": "e", "goal": 1, "planner": planner, "seed": seed,
                          "prior_seed": 0, "reached": not (planner == "sd" and seed == 3),
-                         "uncertainty_mean": u + seed, "rmse_m": 1.0})
+                         "uncertainty_mean": u + seed, "uncertainty_final": 2 * u,
+                         "rmse_m": 1.0, "distance_m": 100.0 * u + (seed == 3) * 1e6})
     s = summary_table(pd.DataFrame(rows)).iloc[0]
     assert s.pairs == 3 and s.uncertainty_mean_ratio == pytest.approx(2.0 / 3.0)
     assert s.rmse_m_ratio == 1.0 and s.rmse_m_lo == s.rmse_m_hi == 1.0
+    # the final uncertainty and the distance as well, over the same pairs (seed 3 left out)
+    assert s.uncertainty_final_ratio == pytest.approx(0.5)
+    assert s.distance_m_ratio == pytest.approx(0.5)
 
 
 def test_mean_curve_averages_where_enough_trials_got_that_far():
@@ -374,7 +379,7 @@ def test_summary_reports_every_variant_against_the_baselines():
         for planner, u in (("vm", 1.0), ("vm-heading", 1.5), ("sd", 2.0)):
             rows.append({"env": "e", "goal": 1, "planner": planner, "seed": seed,
                          "prior_seed": 0, "reached": True, "uncertainty_mean": u + seed,
-                         "rmse_m": 1.0})
+                         "uncertainty_final": u, "rmse_m": 1.0, "distance_m": 100.0})
     s = summary_table(pd.DataFrame(rows)).set_index("pair")
     assert list(s.index) == ["vm/sd", "vm-heading/sd"]  # vm first, then the others
     assert s.loc["vm-heading/sd", "uncertainty_mean_ratio"] == pytest.approx(2.5 / 3.0)
