@@ -100,15 +100,15 @@ def test_vm_heading_without_its_parameters_is_a_config_error():
 
 def test_vm_heading_rel_counts_each_cell_above_the_best_of_every_sector():
     graph, occ = _wall_graph(0.0)
-    params_rel = make_strategy("vm-heading-rel", 3.0, 0.5, heading=PARAMS)
-    assert params_rel.name == "vm-heading-rel" and params_rel.requires == ("slam/graph",)
+    strategy = make_strategy("vm-heading-rel", 3.0, 0.5, heading=PARAMS)
+    assert strategy.name == "vm-heading-rel" and strategy.requires == ("slam/graph",)
     a = np.array([[20.0, 10.0], [20.0, 30.0], [80.0, 30.0], [80.0, 10.0]])
     paths = [a, a[::-1].copy()]
     b = Beliefs(graph=graph, occupancy=occ)
     paper = make_strategy("vm-heading", 3.0, 0.5, heading=PARAMS).score(paths, b)
-    rel = params_rel.score(paths, b)
-    lmin = params_rel.costmap.logdet_min
-    assert lmin == pytest.approx(params_rel.costmap.logdet.min()) and lmin < PRIOR_LOGDET - 5
+    rel = strategy.score(paths, b)
+    lmin = strategy.costmap.logdet_min
+    assert lmin == pytest.approx(strategy.costmap.logdet.min()) and lmin < PRIOR_LOGDET - 5
     for p, r in zip(paper, rel, strict=True):
         # exactly vm-heading's utility plus L_min for each crossed cell, never a negative cost
         assert r.terms.cells == p.terms.cells and r.terms.length_m == p.terms.length_m
