@@ -274,6 +274,8 @@ def _draw_candidates(ax: plt.Axes, trace, candidates, stamp_ns: int | None) -> N
             ax.annotate("", (x + 4 * np.cos(c.heading_rad), y + 4 * np.sin(c.heading_rad)),
                         (x, y), arrowprops={"arrowstyle": "->", "color": REVISIT, "lw": 2},
                         zorder=8)
+        elif c.kind == "search":
+            ax.plot(x, y, "s", color="gold", mec="black", ms=8, zorder=8)
         else:
             ax.plot(x, y, "D", color="lime", mec="black", ms=8, zorder=8)
     if len(candidates.candidates) > 1:
@@ -282,6 +284,9 @@ def _draw_candidates(ax: plt.Axes, trace, candidates, stamp_ns: int | None) -> N
     if "sd" in kinds:
         ax.plot([], [], "D", color="lime", mec="black", ls="none",
                 label="shortest-distance target")
+    if "search" in kinds:
+        ax.plot([], [], "s", color="gold", mec="black", ls="none",
+                label="utility-search target (the roadmap path of best utility)")
     if "pr" in kinds:
         ax.plot([], [], color=REVISIT, marker=r"$\rightarrow$", ms=14, ls="none",
                 label="place-revisiting target, arrow: the heading to arrive with")

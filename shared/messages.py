@@ -610,7 +610,7 @@ class Candidate(JsonMessage):
     """One candidate path of a replan with its utility terms (paper Eq. 7)."""
 
     SCHEMA_NAME: ClassVar[str] = "vmnav.Candidate"
-    kind: Literal["sd", "pr"]
+    kind: Literal["sd", "pr", "search"]  # search: the utility search's path (planner/search.py)
     waypoint: tuple[float, float]
     heading_rad: float
     path: tuple[tuple[float, float], ...]
@@ -637,7 +637,7 @@ class PlannedPath(JsonMessage):
 
     SCHEMA_NAME: ClassVar[str] = "vmnav.PlannedPath"
     replan: int
-    kind: Literal["sd", "pr", "route", "none"]
+    kind: Literal["sd", "pr", "search", "route", "none"]
     waypoint: tuple[float, float]
     path: tuple[tuple[float, float], ...]
     final: bool = False

@@ -20,7 +20,7 @@ from vmnav.shared.geometry import arc_lengths, polyline_length, segment_lengths
 
 @dataclass(frozen=True)
 class Action:
-    kind: str  # "sd" or "pr"
+    kind: str  # "sd", "pr" or "search" (search.py)
     xy: tuple[float, float]
     heading_rad: float  # sd: along the path; pr: facing its cluster
     along_m: float = 0.0  # sd: the target's arc length along the shortest path; pr: unused

@@ -31,12 +31,14 @@ class Graph:
         return len(self._x)
 
     def search(self, sources: Mapping[int, float], targets: Mapping[int, float],
-               goal_xy: tuple[float, float]) -> tuple[list[int], float] | None:
+               goal_xy: tuple[float, float], h_scale: float = 1.0
+               ) -> tuple[list[int], float] | None:
         """The cheapest node sequence from any source (entered at its cost) to any target (left
         at its cost): (nodes, total cost), or None when no target is reachable.
 
-        The heuristic |node - goal_xy| is admissible when every target's leaving cost is at least
-        its distance to goal_xy (true for straight links to the goal)."""
+        The heuristic h_scale * |node - goal_xy| is admissible when no edge costs less than
+        h_scale times its length and every target's leaving cost is at least h_scale times its
+        distance to goal_xy (true for straight links to the goal, h_scale 1, on lengths)."""
         gx, gy = goal_xy
         xs, ys, ptr, idx, w = self._x, self._y, self._ptr, self._idx, self._w
         best: dict[int, float] = {}
@@ -46,7 +48,7 @@ class Graph:
             if c < best.get(n, math.inf):
                 best[n] = c
                 parent[n] = -1
-                heapq.heappush(heap, (c + math.hypot(xs[n] - gx, ys[n] - gy), c, n))
+                heapq.heappush(heap, (c + h_scale * math.hypot(xs[n] - gx, ys[n] - gy), c, n))
         done: set[int] = set()
         end, end_cost = -1, math.inf
         while heap:
@@ -65,7 +67,8 @@ class Graph:
                 if c < best.get(m, math.inf):
                     best[m] = c
                     parent[m] = n
-                    heapq.heappush(heap, (c + math.hypot(xs[m] - gx, ys[m] - gy), c, m))
+                    heapq.heappush(heap, (c + h_scale * math.hypot(xs[m] - gx, ys[m] - gy),
+                                          c, m))
         if end < 0:
             return None
         nodes = [end]

@@ -12,7 +12,9 @@ virtual map; `em`: the SLAM graph), it grows the roadmap (once per mission), the
      the current map puts within the clearance of a wall is approached, one inside a wall is
      a failure);
   2. actions: N_sd shortest-distance targets along it, N_pr place-revisiting targets (Alg. 1);
-  3. candidate paths: A* from the position through each action's target to the goal;
+  3. candidate paths: A* from the position through each action's target to the goal; for the
+     strategies that search (`vm-rel-search`, `vm-heading-rel-search`), also the roadmap path
+     that maximises their utility, followed for d_sd (search.py);
   4. the strategy scores every candidate over the whole path and picks the best;
   5. the vehicle follows the chosen path to its target (`planner/path`), and the planner replans
      when the estimate comes within `waypoint_tolerance_m` of it (having first been farther:
@@ -44,7 +46,8 @@ from vmnav.services.planner.failures import (
     TooManyReplans,
 )
 from vmnav.services.planner.roadmap import ClearanceMap, Roadmap, build_prm, polyline_samples
-from vmnav.services.planner.strategies import Beliefs, Strategy, choose
+from vmnav.services.planner.search import UtilitySearch
+from vmnav.services.planner.strategies import Beliefs, Strategy, choose, searchable
 from vmnav.services.planner.utility import CostMap, compile_kernel
 from vmnav.shared import graph_feed, occupancy_feed, topics
 from vmnav.shared.bus import Envelope
@@ -152,6 +155,7 @@ class Planner:
         self.replans = 0
         self.finished = False
         self._fresh_map = False
+        self.search = UtilitySearch() if searchable(strategy) is not None else None
 
     def set_goal(self, goal: Goal) -> None:
         """Plan to `goal` from now on: what the planner held for a goal before (the path it
@@ -289,8 +293,8 @@ class Planner:
                                  "(planner.max_replans)")
         watch = Stopwatch()
         with watch.time("replan"):
-            options, within = self._options(watch)
-            beliefs = Beliefs(self.costmap, self.graph, self.occupancy)
+            beliefs = Beliefs(self.costmap, self.graph, self.occupancy, self.bounds)
+            options, within = self._options(watch, beliefs)
             with watch.time("utility"):
                 scored = self.strategy.score([o.path for o in options], beliefs)
         best = choose(scored)
@@ -319,10 +323,11 @@ class Planner:
             trigger=trigger)))
         out += watch.envelopes(topics.timing(self.name), t_ns)
 
-    def _options(self, watch: Stopwatch) -> tuple[list[Option], bool]:
+    def _options(self, watch: Stopwatch, beliefs: Beliefs) -> tuple[list[Option], bool]:
         """The replan's candidates: the shortest-distance actions along the A* path to the
-        goal, then the place-revisiting ones that the roadmap reaches; and whether they end at
-        a goal within the clearance of a wall."""
+        goal, then the place-revisiting ones that the roadmap reaches, then the utility
+        search's path (for a strategy that searches); and whether they end at a goal within
+        the clearance of a wall."""
         cfg = self.cfg
         assert self.pose is not None and self.goal is not None and self.roadmap is not None
         here = np.array([self.pose.x_m, self.pose.y_m])
@@ -363,6 +368,18 @@ class Planner:
                 continue
             options.append(Option(a, np.vstack([first.points, rest.points[1:]]), first.points,
                                   False))
+        searched = searchable(self.strategy)
+        if self.search is not None and searched is not None:
+            with watch.time("search"):
+                key, costs = searched.segment_costs(beliefs)
+                route = self.search.route(self.roadmap, key, costs, searched.alpha_per_m, here,
+                                          goal, p_clearance=False, q_clearance=not within)
+            if route is not None:
+                xy, heading, _ = act.point_along(route.points, cfg.d_sd_m)
+                along = min(cfg.d_sd_m, route.length_m)
+                a = act.Action("search", (float(xy[0]), float(xy[1])), heading, along)
+                options.append(Option(a, route.points, act.cut_at(route.points, along),
+                                      along >= route.length_m - 1e-9))
         return options, within
 
     @property

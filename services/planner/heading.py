@@ -23,6 +23,10 @@ first graph and occupancy map the strategy is given (the mapper builds `map/virt
 to the best cell of any sector, L_min, so that length is never a reward on a well-localised prior
 (issue 12, cause 5) while a cell seen in the path's heading still costs less than one that was not.
 
+`vm-heading-rel-search` is `vm-heading-rel` with the utility search's candidate (search.py): its
+maps grown to the planner's bounds, each new cell unobserved, and each roadmap edge costed in
+each direction, since a heading map counts a cell by the heading it is crossed in.
+
 It is an extension of the paper's method, not the paper's: issue 12 of the project's tracker.
 """
 
@@ -31,15 +35,25 @@ from __future__ import annotations
 import math
 from collections.abc import Sequence
 from dataclasses import dataclass
+from typing import TYPE_CHECKING
 
 import numpy as np
 
 from vmnav.services.mapper.builder import Grid, IncrementalMap, VirtualMapParams
-from vmnav.services.planner.strategies import Beliefs, Scored
-from vmnav.services.planner.utility import Terms, grid_cells, samples_with_headings, utility
+from vmnav.services.planner.strategies import Beliefs, Scored, segment_uncertainty
+from vmnav.services.planner.utility import (
+    Terms,
+    grid_cells,
+    pad_grids,
+    samples_with_headings,
+    utility,
+)
 from vmnav.shared import topics
 from vmnav.shared.geometry import wrap_angles
 from vmnav.shared.messages import OccupancyGrid, PoseGraph
+
+if TYPE_CHECKING:
+    from vmnav.services.planner.search import SegmentCosts
 
 
 @dataclass(frozen=True)
@@ -74,6 +88,15 @@ class HeadingCostMap:
             self.keyframes[s] = len(idx)
         self.logdet_min = float(self.logdet.min()) if self.logdet.size else 0.0
 
+    def pad(self, bounds_m: tuple[float, float, float, float]) -> None:
+        """Grow every sector's map, on its lattice, to cover `bounds_m`; the new cells hold
+        the sector's worst value, an unobserved cell's (`CostMap.padded`)."""
+        rows, cols = self.shape
+        origin, self.shape, grids = pad_grids(
+            [g.reshape(rows, cols) for g in self.logdet], self.origin, self.res, bounds_m)
+        self.origin = origin
+        self.logdet = np.stack([g.reshape(-1) for g in grids])
+
     def sector_of(self, heading: np.ndarray) -> np.ndarray:
         return np.round(np.mod(heading, 2.0 * np.pi) / self.width).astype(np.int64) % self.sectors
 
@@ -103,15 +126,34 @@ class HeadingVirtualMapStrategy:
     requires: tuple[str, ...] = (topics.SLAM_GRAPH,)
     uses_revisits = True
 
-    def __init__(self, params: HeadingParams, relative: bool = False) -> None:
+    def __init__(self, params: HeadingParams, relative: bool = False,
+                 search: bool = False) -> None:
+        if search and not relative:
+            raise ValueError("the utility search needs relative costs (vm-heading-rel-search)")
         self.params = params
         self.relative = relative  # vm-heading-rel
-        self.name = "vm-heading-rel" if relative else "vm-heading"
+        self.searches = search  # vm-heading-rel-search
+        self.alpha_per_m = params.alpha_per_m
+        self.name = ("vm-heading-rel-search" if search else "vm-heading-rel" if relative
+                     else "vm-heading")
         self.costmap: HeadingCostMap | None = None
 
-    def score(self, paths: Sequence[np.ndarray], beliefs: Beliefs) -> list[Scored]:
+    def _costmap(self, beliefs: Beliefs) -> HeadingCostMap:
         if self.costmap is None:
             assert beliefs.graph is not None and beliefs.occupancy is not None
             self.costmap = HeadingCostMap(beliefs.graph, beliefs.occupancy, self.params)
-        terms = self.costmap.terms_of(paths, self.params.step_m, self.relative)
+            if self.searches and beliefs.bounds_m is not None:
+                self.costmap.pad(beliefs.bounds_m)
+        return self.costmap
+
+    def score(self, paths: Sequence[np.ndarray], beliefs: Beliefs) -> list[Scored]:
+        terms = self._costmap(beliefs).terms_of(paths, self.params.step_m, self.relative)
         return [Scored(t, utility(t, self.params.alpha_per_m)) for t in terms]
+
+    def segment_costs(self, beliefs: Beliefs) -> tuple[object, SegmentCosts]:
+        costmap = self._costmap(beliefs)
+
+        def costs(starts: np.ndarray, ends: np.ndarray) -> np.ndarray:
+            return segment_uncertainty(costmap.terms_of, starts, ends, self.params.step_m)
+
+        return costmap, costs

@@ -7,6 +7,8 @@
   counts only what keyframes of about the heading the path crosses it in saw, the views a loop
   closure can match. `vm-heading-rel`: the same maps, each cell counted relative to their best
   cell, as `vm-rel` counts them.
+- `vm-rel-search`, `vm-heading-rel-search`: `vm-rel` and `vm-heading-rel` with one more
+  candidate, the roadmap path that maximises their utility (search.py).
 - `sd`: shortest distance: only the shortest-distance actions, U = - length.
 - `em`: full belief propagation along every candidate (em.py), U = - sum over the map of
   log det Sigma_v' - alpha * length.
@@ -20,8 +22,8 @@ virtual map would have said of its path, so a recording shows that too.
 
 from __future__ import annotations
 
-from collections.abc import Sequence
-from dataclasses import dataclass
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, field
 from typing import TYPE_CHECKING, Protocol
 
 import numpy as np
@@ -35,6 +37,7 @@ from vmnav.shared.messages import OccupancyGrid, PoseGraph
 if TYPE_CHECKING:
     from vmnav.services.planner.em import EmParams
     from vmnav.services.planner.heading import HeadingParams
+    from vmnav.services.planner.search import SegmentCosts
     from vmnav.shared.config import VmnavConfig
 
 
@@ -51,6 +54,23 @@ class Beliefs:
     costmap: CostMap | None = None
     graph: PoseGraph | None = None
     occupancy: OccupancyGrid | None = None
+    bounds_m: tuple[float, float, float, float] | None = None  # the planner's map bounds
+
+
+class Searchable(Protocol):
+    """A strategy whose utility is minus alpha * length minus a sum of non-negative segment
+    costs: the planner offers it the roadmap path that maximises it (search.py)."""
+
+    alpha_per_m: float
+
+    def segment_costs(self, beliefs: Beliefs) -> tuple[object, SegmentCosts]:
+        """(a key that changes when the costs do, the costs of segments (starts, ends))."""
+        ...
+
+
+def searchable(strategy: object) -> Searchable | None:
+    """The strategy as a `Searchable` when it asks for the search (`searches`), else None."""
+    return strategy if getattr(strategy, "searches", False) else None  # type: ignore[return-value]
 
 
 class Strategy(Protocol):
@@ -66,17 +86,53 @@ class VirtualMapStrategy:
     alpha_per_m: float
     step_m: float
     relative: bool = False  # vm-rel
+    search: bool = False  # vm-rel-search (relative only): the search's candidate, padded map
     uses_revisits: bool = True
     requires: tuple[str, ...] = (topics.VIRTUAL_MAP,)
+    # search: the padded map of the last virtual map given, (that map, its padded copy)
+    _padded: list[tuple[CostMap, CostMap]] = field(default_factory=list, compare=False,
+                                                    repr=False)
+
+    def __post_init__(self) -> None:
+        if self.search and not self.relative:
+            raise ConfigError("the utility search needs relative costs (vm-rel-search)")
 
     @property
     def name(self) -> str:
-        return "vm-rel" if self.relative else "vm"
+        return "vm-rel-search" if self.search else "vm-rel" if self.relative else "vm"
+
+    @property
+    def searches(self) -> bool:
+        return self.search
+
+    def _costmap(self, beliefs: Beliefs) -> CostMap:
+        assert beliefs.costmap is not None
+        if not self.search or beliefs.bounds_m is None:
+            return beliefs.costmap
+        if not self._padded or self._padded[0][0] is not beliefs.costmap:
+            self._padded[:] = [(beliefs.costmap, beliefs.costmap.padded(beliefs.bounds_m))]
+        return self._padded[0][1]
 
     def score(self, paths: Sequence[np.ndarray], beliefs: Beliefs) -> list[Scored]:
-        assert beliefs.costmap is not None
-        terms = beliefs.costmap.terms_of(paths, self.step_m, self.relative)
+        terms = self._costmap(beliefs).terms_of(paths, self.step_m, self.relative)
         return [Scored(t, utility(t, self.alpha_per_m)) for t in terms]
+
+    def segment_costs(self, beliefs: Beliefs) -> tuple[object, SegmentCosts]:
+        costmap = self._costmap(beliefs)
+
+        def costs(starts: np.ndarray, ends: np.ndarray) -> np.ndarray:
+            return segment_uncertainty(costmap.terms_of, starts, ends, self.step_m)
+
+        return costmap, costs
+
+
+def segment_uncertainty(terms_of: Callable[..., list[Terms]], starts: np.ndarray,
+                        ends: np.ndarray, step_m: float) -> np.ndarray:
+    """The relative uncertainty term of each segment (starts[i] to ends[i]) alone."""
+    if not len(starts):
+        return np.zeros(0)
+    paths = list(np.stack([np.asarray(starts, dtype=float), np.asarray(ends, dtype=float)], 1))
+    return np.array([t.uncertainty for t in terms_of(paths, step_m, True)])
 
 
 @dataclass(frozen=True)
@@ -94,8 +150,10 @@ class ShortestDistanceStrategy:
         return [Scored(t, -t.length_m) for t in terms]
 
 
-STRATEGIES = ("vm", "vm-rel", "vm-heading", "vm-heading-rel", "sd", "em")
-HEADING_STRATEGIES = ("vm-heading", "vm-heading-rel")  # they take HeadingParams
+STRATEGIES = ("vm", "vm-rel", "vm-heading", "vm-heading-rel", "vm-rel-search",
+              "vm-heading-rel-search", "sd", "em")
+# they take HeadingParams
+HEADING_STRATEGIES = ("vm-heading", "vm-heading-rel", "vm-heading-rel-search")
 
 
 def known_strategies() -> tuple[str, ...]:
@@ -124,15 +182,17 @@ def plugin_strategy(name: str, config: VmnavConfig) -> Strategy:
 
 def make_strategy(name: str, alpha_per_m: float, step_m: float,
                   em: EmParams | None = None, heading: HeadingParams | None = None) -> Strategy:
-    if name in ("vm", "vm-rel"):
-        return VirtualMapStrategy(alpha_per_m, step_m, relative=name == "vm-rel")
+    if name in ("vm", "vm-rel", "vm-rel-search"):
+        return VirtualMapStrategy(alpha_per_m, step_m, relative=name != "vm",
+                                  search=name == "vm-rel-search")
     if name in HEADING_STRATEGIES:
         if heading is None:
             raise ConfigError(f"planner strategy {name!r} needs its parameters "
                               "(HeadingParams)")
         from vmnav.services.planner.heading import HeadingVirtualMapStrategy
 
-        return HeadingVirtualMapStrategy(heading, relative=name == "vm-heading-rel")
+        return HeadingVirtualMapStrategy(heading, relative=name != "vm-heading",
+                                         search=name == "vm-heading-rel-search")
     if name == "sd":
         return ShortestDistanceStrategy(step_m)
     if name == "em":

@@ -192,6 +192,17 @@ class CostMap:
         self.logdet_min = float(self.logdet.min()) if self.logdet.size else 0.0
         self._mark: np.ndarray | None = None  # terms_of's scratch: a zeroed flag per cell
 
+    def padded(self, bounds_m: tuple[float, float, float, float]) -> CostMap:
+        """This map grown, on its own lattice, to cover `bounds_m` (x0, y0, x1, y1): the new
+        cells hold the map's worst value, an unobserved cell's (the prior). The search
+        strategies (search.py) read it, so that a path outside the mapped area is not free."""
+        origin, shape, (logdet,) = pad_grids([self.logdet.reshape(self.shape)], self.origin,
+                                             self.res, bounds_m)
+        out = object.__new__(CostMap)
+        out.origin, out.res, out.shape = origin, self.res, shape
+        out.logdet, out.logdet_min, out._mark = logdet.reshape(-1), self.logdet_min, None
+        return out
+
     def crossed(self, paths: Sequence[np.ndarray], step_m: float
                 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """(path index, flat cell) of every cell a path crosses, each once per path, and the
@@ -226,6 +237,23 @@ class CostMap:
 
     def terms(self, path: np.ndarray, step_m: float) -> Terms:
         return self.terms_of([path], step_m)[0]
+
+
+def pad_grids(grids: Sequence[np.ndarray], origin: np.ndarray, res: float,
+              bounds_m: tuple[float, float, float, float]
+              ) -> tuple[np.ndarray, tuple[int, int], list[np.ndarray]]:
+    """Grids of one lattice (rows, cols; row 0 at `origin`'s y) grown by whole cells until they
+    cover `bounds_m`, each new cell at its grid's largest value: (origin, shape, grids)."""
+    x0, y0, x1, y1 = bounds_m
+    rows, cols = np.shape(grids[0])
+    left = max(0, math.ceil((origin[0] - x0) / res))
+    below = max(0, math.ceil((origin[1] - y0) / res))
+    right = max(0, math.ceil((x1 - (origin[0] + cols * res)) / res))
+    above = max(0, math.ceil((y1 - (origin[1] + rows * res)) / res))
+    out = [np.pad(np.asarray(g, dtype=float), ((below, above), (left, right)),
+                  constant_values=float(np.max(g)) if np.size(g) else 0.0) for g in grids]
+    new_origin = np.array([origin[0] - left * res, origin[1] - below * res])
+    return new_origin, (rows + below + above, cols + left + right), out
 
 
 def compile_kernel() -> None:
