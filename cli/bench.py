@@ -368,7 +368,8 @@ def bench_slam(world: str, laps: int, console: Console) -> dict[str, Any]:
 def bench_planner(worlds: list[str], positions: int, console: Console) -> dict[str, Any]:
     """Per replan, on one core: the wall time of the utility evaluation of all candidates (the
     paper's Table I measure) and of the replan's A* searches, for EM, VM (and vm-rel,
-    vm-heading and vm-heading-rel, whose first replan also builds their maps) and SD,
+    vm-heading and vm-heading-rel, whose first replan also builds their maps, and the two
+    that search, whose utility search is timed apart: its first replan costs every edge) and SD,
     replanning from `positions` points along each world's exploration route to each of its
     three goals, on the world's prior (its occupancy map and virtual map; for EM its graph,
     with the vehicle as a new keyframe tied by odometry to the prior keyframe nearest it)."""
@@ -397,7 +398,7 @@ def bench_planner(worlds: list[str], positions: int, console: Console) -> dict[s
     table.add_column("world", no_wrap=True)
     table.add_column("planner", no_wrap=True)
     for name, width in (("n", 3), ("cand", 4), ("wall", 5), ("p90", 5), ("CPU", 5), ("p90", 5),
-                        ("A*", 5)):
+                        ("A*", 5), ("search", 6)):
         table.add_column(name, justify="right", no_wrap=True, min_width=width)
     for world_name in worlds:
         world = load_world(world_name)
@@ -409,13 +410,13 @@ def bench_planner(worlds: list[str], positions: int, console: Console) -> dict[s
                   for s in np.linspace(0, length, positions + 2)[1:-1]]
         graphs = [_graph_with_vehicle(prior.graph, p, heading, cfg) for p, heading in starts]
         results[world.name] = {}
-        for strategy in ("em", "vm", "vm-rel", *HEADING_STRATEGIES, "sd"):
+        for strategy in ("em", "vm", "vm-rel", "vm-rel-search", *HEADING_STRATEGIES, "sd"):
             planner = Planner("planner", pc, make_strategy(
                 strategy, pc.alpha_per_m, pc.utility_step_m,
                 em_params(cfg) if strategy == "em" else None,
                 heading_params(cfg) if strategy in HEADING_STRATEGIES else None),
                 world.bounds_m, 0)
-            utility, cpu, astar, ncand = [], [], [], []
+            utility, cpu, astar, search, ncand = [], [], [], [], []
             with threadpool_limits(1):
                 for g in (1, 2, 3):
                     gx, gy = world.goal(g)
@@ -440,6 +441,8 @@ def bench_planner(worlds: list[str], positions: int, console: Console) -> dict[s
                                     cpu.append(m.wall_s * 1e3)
                                 elif m.name == "astar":
                                     astar.append(m.wall_s * 1e3)
+                                elif m.name == "search":
+                                    search.append(m.wall_s * 1e3)
                             elif e.topic == topics.CANDIDATES:
                                 ncand.append(len(e.decode().candidates))
             if not utility:
@@ -454,11 +457,14 @@ def bench_planner(worlds: list[str], positions: int, console: Console) -> dict[s
                    "utility_cpu_ms_median": float(np.median(cpu)),
                    "utility_cpu_ms_p90": float(np.percentile(cpu, 90)),
                    "astar_ms_median": float(np.median(astar))}
+            if search:
+                row["search_ms_median"] = float(np.median(search))
             results[world.name][strategy] = row
             table.add_row(world.name, strategy, str(len(u)), f"{row['candidates_median']:.0f}",
                           *(_ms(row[k]) for k in ("utility_ms_median", "utility_ms_p90",
                                                   "utility_cpu_ms_median", "utility_cpu_ms_p90",
-                                                  "astar_ms_median")))
+                                                  "astar_ms_median")),
+                          _ms(row["search_ms_median"]) if search else "-")
     console.print(table)
     return results
 

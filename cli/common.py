@@ -156,7 +156,10 @@ PlannerOpt = Annotated[str, typer.Option("--planner", callback=check_planner,
                                          help="vm: virtual-map utility (the paper's); "
                                          "vm-rel: its cells counted relative to the map's best "
                                          "cell; vm-heading: a virtual map per heading (not the "
-                                         "paper's); vm-heading-rel: both; sd: shortest distance; "
+                                         "paper's); vm-heading-rel: both; vm-rel-search, "
+                                         "vm-heading-rel-search: with the roadmap path of "
+                                         "best utility as one more candidate; sd: shortest "
+                                         "distance; "
                                          "em: belief propagation "
                                          "per candidate (the paper's EM baseline); or "
                                          "an installed strategy (vmnav services)")]

@@ -197,7 +197,8 @@ def rerun(
 def replan(
     file: Annotated[Path, typer.Argument(help="a mission recording (vmnav mission)")],
     planner: Annotated[str | None, typer.Option("--planner", help="vm, vm-rel, "
-                                                "vm-heading, vm-heading-rel, sd or em"
+                                                "vm-heading, vm-heading-rel, vm-rel-search, "
+                                                "vm-heading-rel-search, sd or em"
                                                 + _dflt("the recorded one"))] = None,
     out_file: Annotated[Path | None, typer.Option("--out", help="recording of the new planner "
                                                   "outputs"

@@ -449,7 +449,9 @@ class PlannerConfig(_Section):
                           "the map's best cell (length never a reward); vm-heading: each cell's "
                           "uncertainty from the keyframes of about the heading the path crosses "
                           "it in (not the paper's); vm-heading-rel: vm-heading's maps counted "
-                          "as vm-rel counts cells; sd: shortest distance; "
+                          "as vm-rel counts cells; vm-rel-search, vm-heading-rel-search: "
+                          "vm-rel and vm-heading-rel with one more candidate, the roadmap path "
+                          "of best utility (not the paper's); sd: shortest distance; "
                           "em: full belief propagation (the `em` section); another name: a "
                           "strategy installed under the `vmnav.strategies` entry points")
     d_sd_m: float = Field(25.0, gt=0, description="paper: shortest-distance action this far "
@@ -490,8 +492,8 @@ class PlannerConfig(_Section):
     edge_step_m: float = Field(0.5, gt=0, description="edges are checked every this far")
     utility_step_m: float = Field(0.5, gt=0, description="paths are sampled every this far to "
                                   "find the virtual-map cells they cross")
-    heading_sector_deg: float = Field(15.0, gt=0, le=360, description="vm-heading and "
-                                      "vm-heading-rel (not the "
+    heading_sector_deg: float = Field(15.0, gt=0, le=360, description="vm-heading, "
+                                      "vm-heading-rel and vm-heading-rel-search (not the "
                                       "paper's): one virtual map per heading sector this wide, "
                                       "each from the keyframes within slam.loop_max_heading_deg "
                                       "of its centre")

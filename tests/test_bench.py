@@ -47,10 +47,16 @@ def test_bench_planner_times_utility_and_astar_per_replan(tmp_path):
     assert proc.returncode == 0, proc.stderr
     figures = json.loads(proc.stdout)["pool"]  # stdout is the JSON alone
     # the paper's Table I, and the variants
-    assert set(figures) == {"em", "vm", "vm-rel", "vm-heading", "vm-heading-rel", "sd"}
+    assert set(figures) == {"em", "vm", "vm-rel", "vm-heading", "vm-heading-rel",
+                            "vm-rel-search", "vm-heading-rel-search", "sd"}
     assert all(row["replans"] == 9 for row in figures.values())  # 3 positions x 3 goals
     assert figures["sd"]["candidates_median"] == 1 < figures["vm"]["candidates_median"]
     assert figures["em"]["candidates_median"] == figures["vm"]["candidates_median"]
+    # the search strategies: vm-rel's candidates and the search's path, its time apart
+    for name in ("vm-rel-search", "vm-heading-rel-search"):
+        assert figures[name]["candidates_median"] == figures["vm-rel"]["candidates_median"] + 1
+        assert figures[name]["search_ms_median"] > 0
+    assert "search_ms_median" not in figures["vm-rel"]
     for row in figures.values():
         assert row["utility_ms_median"] > 0 and row["astar_ms_median"] >= 0
         assert row["utility_cpu_ms_median"] > 0

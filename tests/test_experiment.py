@@ -174,7 +174,7 @@ def test_bad_input_is_a_one_line_error(experiment, tmp_path):
                     "unknown env 'atlantis'")
     _one_line_error(run_cli("experiment", "run", fresh, "--envs", POOL, "--planners", "vm,zz"),
                     "unknown planner zz; the planner knows vm, vm-rel, vm-heading, "
-                    "vm-heading-rel, sd, em")
+                    "vm-heading-rel, vm-rel-search, vm-heading-rel-search, sd, em")
     _one_line_error(run_cli("experiment", "run", str(out), *GRID[:-4], "--max-sim-time", "150",
                             "--explore-sim-time", "90"),
                     "holds another experiment (its mission_sim_s differ)")

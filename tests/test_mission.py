@@ -165,7 +165,8 @@ def test_mission_rejects_bad_goals_and_planners(prior, tmp_path):
     assert proc.returncode == 2 and "--goal" in proc.stderr
     proc = run_cli("mission", POOL, "--planner", "ems", "--prior", str(prior))
     assert proc.returncode == 2
-    assert "choose one of vm, vm-rel, vm-heading, vm-heading-rel, sd, em" in proc.stderr
+    assert ("choose one of vm, vm-rel, vm-heading, vm-heading-rel, vm-rel-search, "
+            "vm-heading-rel-search, sd, em") in " ".join(proc.stderr.split())
     walled = tmp_path / "walled.toml"
     walled.write_text((FIXTURES / "pool.toml").read_text().replace(
         "goals = [[70, 10], [70, 35], [10, 35]]", "goals = [[70, 10], [40, 47], [10, 35]]"))

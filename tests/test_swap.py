@@ -141,7 +141,8 @@ def test_an_installed_plugin_is_found_by_name(prior, inproc_swapped, tmp_path):
         inproc_swapped)
     unknown = vmnav(*mission_args(prior, tmp_path / "x.mcap", "--planner", "nearest"))
     assert unknown.returncode == 2
-    assert "choose one of vm, vm-rel, vm-heading, vm-heading-rel, sd, em" in unknown.stderr
+    assert ("choose one of vm, vm-rel, vm-heading, vm-heading-rel, vm-rel-search, "
+            "vm-heading-rel-search, sd, em") in " ".join(unknown.stderr.split())
 
 
 def test_an_external_planner_joins_the_run(prior, zenoh_swapped, tmp_path):
