@@ -194,3 +194,32 @@ def test_the_search_needs_relative_costs():
         VirtualMapStrategy(3.0, 0.5, relative=False, search=True)
     assert not getattr(make_strategy("vm-rel", 3.0, 0.5), "searches", False)
     assert not getattr(make_strategy("sd", 3.0, 0.5), "searches", False)
+
+
+def test_a_search_mission_reaches_its_goal_and_replays_exactly(pool_prior, tmp_path):
+    """A whole mission of vm-heading-rel-search on the fixture world: every replan offers the
+    search's path, the chosen one is the best utility, and `vmnav replan` makes the same
+    decisions from the recording."""
+    import json
+
+    from vmnav.shared.recording import iter_envelopes
+    from vmnav.shared.runs import launch
+    from vmnav.shared.wiring import graph
+
+    from .conftest import run_cli
+    from .test_mission import mission_config
+
+    path = tmp_path / "search.mcap"
+    result = launch("mission", graph("mission"),
+                    mission_config(pool_prior, 2, "vm-heading-rel-search"), "inproc", path)
+    assert result.status is not None and result.status.state == "reached"
+    replans = [e.decode() for e in iter_envelopes(path) if e.topic == topics.CANDIDATES]
+    assert len(replans) >= 2
+    for c in replans:
+        assert c.strategy == "vm-heading-rel-search"
+        assert [k.kind for k in c.candidates].count("search") == 1
+        assert c.chosen == int(np.argmax([k.utility for k in c.candidates]))
+    proc = run_cli("replan", str(path), "--out", str(tmp_path / "again.mcap"), "--json",
+                   timeout=300, check=True)
+    summary = json.loads(proc.stdout.strip().splitlines()[-1])
+    assert summary["identical"] and summary["same"] == summary["replans"] == len(replans)
