@@ -192,6 +192,10 @@ def test_the_search_needs_relative_costs():
 
     with pytest.raises(ConfigError, match="relative"):
         VirtualMapStrategy(3.0, 0.5, relative=False, search=True)
+    from vmnav.services.planner.heading import HeadingVirtualMapStrategy
+
+    with pytest.raises(ConfigError, match="relative"):
+        HeadingVirtualMapStrategy(PARAMS, relative=False, search=True)
     assert not getattr(make_strategy("vm-rel", 3.0, 0.5), "searches", False)
     assert not getattr(make_strategy("sd", 3.0, 0.5), "searches", False)
 

@@ -49,6 +49,7 @@ from vmnav.services.planner.utility import (
     utility,
 )
 from vmnav.shared import topics
+from vmnav.shared.errors import ConfigError
 from vmnav.shared.geometry import wrap_angles
 from vmnav.shared.messages import OccupancyGrid, PoseGraph
 
@@ -129,7 +130,8 @@ class HeadingVirtualMapStrategy:
     def __init__(self, params: HeadingParams, relative: bool = False,
                  search: bool = False) -> None:
         if search and not relative:
-            raise ValueError("the utility search needs relative costs (vm-heading-rel-search)")
+            raise ConfigError("the utility search needs relative costs "
+                              "(vm-heading-rel-search)")
         self.params = params
         self.relative = relative  # vm-heading-rel
         self.searches = search  # vm-heading-rel-search
