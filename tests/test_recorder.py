@@ -28,16 +28,24 @@ def _service_process(name: str) -> psutil.Process:
     raise AssertionError(f"no process for service {name}")
 
 
-def _run_and_signal(tmp_path, victim: str, sig: int, at_tick: int = 150):
-    """A long Zenoh toy run with small chunks; `victim` gets `sig` at tick `at_tick`."""
+def _run_and_signal(tmp_path, victim: str, sig: int, at_tick: int = 150,
+                    min_bytes: int = 16384):
+    """A long Zenoh toy run with small chunks; `victim` gets `sig` at the first tick from
+    `at_tick` on at which the recording holds `min_bytes` (about 300 messages in closed chunks):
+    the recorder receives over Zenoh at its own pace, and on a loaded machine it had written 33
+    messages by tick 150."""
     cfg = toy_config(sim_s=600.0, target_xy_m=(1e6, 0.0)).with_overrides(
         recorder={"chunk_size_bytes": 4096}, run={"stall_timeout_s": 30.0})
     path = tmp_path / "run.mcap"
     ticks = []
 
+    sent = []
+
     def on_tick(t_ns, status):
         ticks.append(t_ns)
-        if len(ticks) == at_tick:
+        if (not sent and len(ticks) >= at_tick and path.exists()
+                and path.stat().st_size >= min_bytes):
+            sent.append(len(ticks))
             os.kill(_service_process(victim).pid, sig)
 
     t0 = time.monotonic()
