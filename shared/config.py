@@ -260,6 +260,12 @@ class SlamConfig(_Section):
                                      "paper's model (prior, odometry, ICP and loop factors "
                                      "only). Its bias is slow, so a value must be inflated "
                                      "well past the white noise (e.g. 0.05)")
+    ahrs_bias_factors: bool = Field(False, description="the AHRS heading as a factor per "
+                                    "keyframe, its bias a variable of the graph (a "
+                                    "Gauss-Markov process of sim.imu's spec, as dead "
+                                    "reckoning's filter models it: services/slam/ahrs.py), so "
+                                    "the graph knows the heading to the bias's spread. Off "
+                                    "(default): the paper's model. Not with the em planner")
     sequential_keyframes: int = Field(3, ge=1, description="match against the previous few")
     icp_max_distance_m: float = Field(1.5, gt=0, description="correspondence distance")
     normal_neighbors: int = Field(20, ge=3, description="points in each target point's "

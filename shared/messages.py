@@ -330,10 +330,14 @@ class Factor(JsonMessage):
     kind: "prior" (one key), "odometry", "icp" (sequential scan match) or "loop" (two keys).
     measurement: (x, y, yaw) of the prior pose, or of the relative pose key[0] -> key[1].
     covariance: row-major 3x3 noise covariance of the measurement.
+    With `slam.ahrs_bias_factors`, also "ahrs" (one key: keyframe k's heading plus its AHRS
+    bias is measurement[0]) and "bias" (one key: the bias's prior; two: its Gauss-Markov link,
+    phi = measurement[0]); for these 1-D kinds covariance[0] is the variance, the rest 0
+    (services/slam/ahrs.py).
     """
 
     SCHEMA_NAME: ClassVar[str] = "vmnav.Factor"
-    kind: Literal["prior", "odometry", "icp", "loop"]
+    kind: Literal["prior", "odometry", "icp", "loop", "ahrs", "bias"]
     keys: tuple[int, ...]
     measurement: Vec3
     covariance: Mat3

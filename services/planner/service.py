@@ -17,6 +17,7 @@ from vmnav.services.planner.strategies import (
     plugin_strategy,
 )
 from vmnav.shared.config import VmnavConfig
+from vmnav.shared.errors import ConfigError
 from vmnav.shared.wiring import RunContext
 from vmnav.shared.world import load_world
 
@@ -32,6 +33,10 @@ def em_params(config: VmnavConfig) -> EmParams:
     from vmnav.services.planner.em import EmParams
 
     slam, sonar, em, pc = config.slam, config.sim.sonar, config.em, config.planner
+    if slam.ahrs_bias_factors:
+        # its belief propagation numbers the graph's variables as poses only
+        raise ConfigError("the em planner does not predict the AHRS bias factors: plan with "
+                          "another strategy, or set slam.ahrs_bias_factors = false")
     icp, loop = np.diag(np.square(slam.icp_sigmas)), np.diag(np.square(slam.loop_sigmas))
     return EmParams(
         alpha_per_m=pc.alpha_per_m, step_m=pc.utility_step_m,

@@ -10,6 +10,7 @@ from __future__ import annotations
 import gtsam
 import numpy as np
 
+from vmnav.services.slam import ahrs
 from vmnav.shared.geometry import covariance_to_map
 from vmnav.shared.messages import Factor, PoseGraph
 
@@ -27,6 +28,8 @@ def noise(covariance: np.ndarray, robust: str = "") -> gtsam.noiseModel.Base:
 
 
 def to_factor(f: Factor) -> gtsam.NonlinearFactor:
+    if f.kind in ahrs.KINDS:  # the AHRS heading and its bias (services/slam/ahrs.py)
+        return ahrs.to_gtsam(f)
     z = gtsam.Pose2(*f.measurement)
     model = noise(np.reshape(f.covariance, (3, 3)), f.robust)
     if f.kind == "prior":
@@ -42,6 +45,10 @@ def rebuild(graph: PoseGraph) -> tuple[gtsam.NonlinearFactorGraph, gtsam.Values]
     values = gtsam.Values()
     for key, pose in zip(graph.keys, graph.poses, strict=True):
         values.insert(X(key), gtsam.Pose2(*pose))
+    for key in ahrs.bias_keys(graph.factors):
+        # the message holds no bias estimate; the bias enters its factors linearly, so the
+        # graph's information (its marginals) does not depend on where it starts
+        values.insert(ahrs.B(key), 0.0)
     return g, values
 
 
@@ -65,6 +72,13 @@ class Backend:
     def add_keyframe(self, key: int, initial: gtsam.Pose2) -> None:
         self._values.insert(X(key), initial)
         self.keys.append(key)
+
+    def add_bias(self, key: int, initial: float) -> None:
+        """Keyframe `key`'s AHRS bias as a variable (services/slam/ahrs.py)."""
+        self._values.insert(ahrs.B(key), initial)
+
+    def bias(self, key: int) -> float:
+        return self.estimate.atDouble(ahrs.B(key))
 
     def add(self, factor: Factor) -> None:
         self.factors.append(factor)

@@ -54,7 +54,7 @@ import gtsam
 import numpy as np
 from scipy.spatial import cKDTree
 
-from vmnav.services.slam import features, registration
+from vmnav.services.slam import ahrs, features, registration
 from vmnav.services.slam.backend import Backend, world_covariance
 from vmnav.services.slam.ekf import DeadReckoning
 from vmnav.services.slam.loops import LoopCloser
@@ -95,9 +95,13 @@ class Slam:
     inputs = (topics.DVL, topics.IMU, topics.SONAR)
 
     def __init__(self, name: str, cfg: SlamConfig, dr: DeadReckoning,
-                 occupancy: DeformableOccupancy, loops: LoopCloser) -> None:
+                 occupancy: DeformableOccupancy, loops: LoopCloser,
+                 ahrs_params: ahrs.AhrsParams | None = None) -> None:
         self.name, self.cfg, self.dr, self.occupancy = name, cfg, dr, occupancy
         self.loops = loops
+        # the AHRS heading as factors, its bias a variable (slam.ahrs_bias_factors)
+        self.ahrs_params = ahrs_params
+        self.ahrs = ahrs.AhrsAverage()
         self.outputs = (topics.SLAM_POSE, *graph_feed.TOPICS, topics.SLAM_SCAN,
                         *occupancy_feed.TOPICS, topics.timing(name))
         self.backend = Backend()
@@ -128,6 +132,8 @@ class Slam:
             empty = np.zeros((0, 2))
             self.keyframes.append(Keyframe(key, stamp, gtsam.Pose2(*pose), points, empty, empty))
             self.backend.add_keyframe(key, gtsam.Pose2(*pose))
+        for key in ahrs.bias_keys(graph.factors):
+            self.backend.add_bias(key, 0.0)  # linear in its factors: one update solves it
         for f in graph.factors:
             self.backend.add(f)
         self.backend.update()
@@ -197,12 +203,14 @@ class Slam:
         self.keyframes.append(kf)
         if key == self.first_key:
             self.backend.add_keyframe(key, dr)
+            self._ahrs_factors(kf, None)
             self.backend.add(Factor(kind="prior", keys=(key,), measurement=_pose(dr),
                                     covariance=_cov9(np.diag(np.square(cfg.prior_sigmas)))))
         else:
             prev = self.keyframes[key - 1]
             odometry = prev.dr.between(dr)
             self.backend.add_keyframe(key, self.backend.pose(key - 1).compose(odometry))
+            self._ahrs_factors(kf, prev)
             self.backend.add(Factor(kind="odometry", keys=(key - 1, key),
                                     measurement=_pose(odometry), covariance=_cov9(self._odo_cov)))
             self._sequential_match(key, odometry)
@@ -234,6 +242,17 @@ class Slam:
             self._refresh_marginals(key - cfg.marginals_recent)
         self.loops.propose(key, self)
         return kf
+
+    def _ahrs_factors(self, kf: Keyframe, prev: Keyframe | None) -> None:
+        """Keyframe `kf`'s AHRS heading and bias link, with slam.ahrs_bias_factors
+        (services/slam/ahrs.py); its bias starts where the previous one's estimate is."""
+        heading = self.ahrs.take(kf.stamp_ns)
+        if self.ahrs_params is None:
+            return
+        self.backend.add_bias(kf.key, 0.0 if prev is None else self.backend.bias(prev.key))
+        for f in ahrs.factors(self.ahrs_params, kf.key, kf.stamp_ns,
+                              None if prev is None else (prev.key, prev.stamp_ns), heading):
+            self.backend.add(f)
 
     def _absolute_factors(self, kf: Keyframe) -> list[Factor]:
         """Unary factors on keyframe `kf` beyond the start's prior: none in the paper's model."""
@@ -388,6 +407,7 @@ class Slam:
             elif env.topic == topics.IMU:
                 m = env.decode()
                 self.dr.on_imu(m.yaw_rad, m.yaw_rate_radps)
+                self.ahrs.on_imu(env.stamp_ns, m.yaw_rad, m.yaw_rate_radps)
             elif env.topic == topics.SONAR:
                 self._on_sonar(env, out)
         if len(self.keyframes) == keyframes:

@@ -5,6 +5,7 @@ from __future__ import annotations
 
 from typing import Any
 
+from vmnav.services.slam.ahrs import AhrsParams
 from vmnav.services.slam.core import Slam
 from vmnav.services.slam.ekf import DeadReckoning
 from vmnav.services.slam.loops import LoopCloser, LoopParams
@@ -29,6 +30,8 @@ def build(name: str, ctx: RunContext, kind: type[Slam] = Slam, **kwargs: Any) ->
     occupancy = DeformableOccupancy((x0 - m, y0 - m, x1 + m, y1 + m), cfg.occupancy_resolution_m,
                                     cfg.occupancy_hit, cfg.occupancy_miss, cfg.occupancy_clamp)
     loops = LoopCloser(LoopParams.from_config(cfg, ctx.config.sim.sonar))
+    if cfg.ahrs_bias_factors:
+        kwargs.setdefault("ahrs_params", AhrsParams.from_imu(ctx.config.sim.imu))
     slam = kind(name, cfg, dr, occupancy, loops, **kwargs)
     if ctx.config.mission.prior is not None:
         prior = load_prior(ctx.config.mission.prior)
