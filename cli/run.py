@@ -101,6 +101,10 @@ class RunCommand:
         from vmnav.shared.swaps import check_swaps
         from vmnav.shared.wiring import RunContext
 
+        if "planner" in services and cfg.planner.strategy == "em":
+            from vmnav.services.planner.service import em_params
+
+            em_params(cfg)  # its parameters from the SLAM's: a combination it refuses says so
         check_swaps(RunContext("check", self._apply(services, cfg), services))
 
     def launch(self, graph_name: str, services: tuple[str, ...], cfg: Any, runner: str,

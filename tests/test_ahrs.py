@@ -168,3 +168,14 @@ def test_a_mission_from_that_prior_starts_its_own_bias_chain(ahrs_prior, tmp_pat
     # the mission's keyframes each have their heading
     assert sum(f.kind == "ahrs" and f.keys[0] >= prior_keys for f in g.factors) == \
         len(g.keys) - prior_keys
+
+
+def test_a_mission_with_the_em_planner_and_the_ahrs_factors_is_refused_before_it_runs(
+        ahrs_prior, tmp_path, cli):
+    config = tmp_path / "ahrs.toml"
+    config.write_text("[slam]\nahrs_bias_factors = true\n")
+    out = tmp_path / "em.mcap"
+    proc = cli("mission", POOL, "--goal", "2", "--planner", "em", "--prior", str(ahrs_prior),
+               "--config", str(config), "--runner", "inproc", "--out", str(out))
+    assert proc.returncode == 1 and "ahrs_bias_factors" in proc.stderr
+    assert "Traceback" not in proc.stderr and not out.exists()
