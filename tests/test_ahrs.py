@@ -53,6 +53,21 @@ def test_the_first_keyframe_has_the_bias_prior_and_the_next_its_gauss_markov_lin
     assert nxt[0].covariance[0] == pytest.approx(0.026**2 * (1 - phi**2))
 
 
+def test_the_factors_are_exact_away_from_where_they_were_linearised():
+    heading = ahrs.factors(PARAMS, 4, int(9e9), (3, int(6e9)), (3.1, 10))
+    link, measured = (ahrs.to_gtsam(f) for f in heading)
+    v = gtsam.Values()
+    v.insert(X(4), gtsam.Pose2(120.0, -40.0, -3.1))  # across +-pi from z = 3.1
+    v.insert(ahrs.B(4), 0.02)
+    v.insert(ahrs.B(3), -0.01)
+    sigma_v = PARAMS.sigma_rad / math.sqrt(10)
+    expected = math.remainder(-3.1 + 0.02 - 3.1, math.tau) / sigma_v
+    assert measured.error(v) == pytest.approx(0.5 * expected**2, rel=1e-9)
+    phi = heading[0].measurement[0]
+    expected = (0.02 - phi * -0.01) / math.sqrt(heading[0].covariance[0])
+    assert link.error(v) == pytest.approx(0.5 * expected**2, rel=1e-9)
+
+
 def _chain(rng: np.random.Generator, n: int, with_ahrs: bool) -> tuple[Backend, np.ndarray]:
     """A straight run of n keyframes 3 s apart, odometry in heading as noisy as vmnav's
     (0.005 rad) and, with_ahrs, the AHRS's heading with a Gauss-Markov bias drawn from its

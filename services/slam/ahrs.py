@@ -118,37 +118,30 @@ def bias_keys(factors_: list[Factor] | tuple[Factor, ...]) -> list[int]:
 
 
 def to_gtsam(f: Factor) -> gtsam.NonlinearFactor:
+    """The GTSAM factor of an "ahrs" or "bias" Factor. Both are linear in the heading's and the
+    bias's local coordinates (a Pose2's heading moves by exactly its tangent's third
+    component), so they are linear factors held at a linearisation point, exact at every
+    other: GTSAM's own C++ factors, which iSAM2 relinearises as fast as the pose factors (a
+    Python CustomFactor made each keyframe's update about 10x slower, since absolute heading
+    moves every pose and iSAM2 relinearises them all)."""
     model = gtsam.noiseModel.Isotropic.Sigma(1, math.sqrt(f.covariance[0]))
     value = f.measurement[0]
+    lin = gtsam.Values()
     if f.kind == "ahrs":
-        return gtsam.CustomFactor(model, [X(f.keys[0]), B(f.keys[0])], _heading(value))
-    if len(f.keys) == 1:
+        k = f.keys[0]
+        lin.insert(X(k), gtsam.Pose2(0.0, 0.0, value))  # at theta = z, b = 0 the error is 0
+        lin.insert(B(k), 0.0)
+        linear = gtsam.JacobianFactor(X(k), _D_HEADING, B(k), _ONE, _ZERO, model)
+    elif len(f.keys) == 1:
         return gtsam.PriorFactorDouble(B(f.keys[0]), 0.0, model)
-    return gtsam.CustomFactor(model, [B(f.keys[0]), B(f.keys[1])], _markov(value))
+    else:
+        j, k = f.keys
+        lin.insert(B(j), 0.0)
+        lin.insert(B(k), 0.0)
+        linear = gtsam.JacobianFactor(B(j), np.array([[-value]]), B(k), _ONE, _ZERO, model)
+    return gtsam.LinearContainerFactor(linear, lin)
 
 
-def _heading(z: float):  # noqa: ANN202 - GTSAM's CustomFactor callback
-    h_pose, h_bias = np.array([[0.0, 0.0, 1.0]]), np.array([[1.0]])
-
-    def error(this: gtsam.CustomFactor, v: gtsam.Values, H: list[np.ndarray] | None
-              ) -> np.ndarray:
-        k = this.keys()
-        if H is not None:
-            H[0], H[1] = h_pose, h_bias
-        return np.array([math.remainder(v.atPose2(k[0]).theta() + v.atDouble(k[1]) - z,
-                                        math.tau)])
-
-    return error
-
-
-def _markov(phi: float):  # noqa: ANN202 - GTSAM's CustomFactor callback
-    h_prev, h_next = np.array([[-phi]]), np.array([[1.0]])
-
-    def error(this: gtsam.CustomFactor, v: gtsam.Values, H: list[np.ndarray] | None
-              ) -> np.ndarray:
-        k = this.keys()
-        if H is not None:
-            H[0], H[1] = h_prev, h_next
-        return np.array([v.atDouble(k[1]) - phi * v.atDouble(k[0])])
-
-    return error
+_D_HEADING = np.array([[0.0, 0.0, 1.0]])  # d theta / d (Pose2 tangent)
+_ONE = np.array([[1.0]])
+_ZERO = np.array([0.0])
