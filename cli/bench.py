@@ -259,9 +259,11 @@ def bench_mapper(worlds: list[str], repeats: int, console: Console) -> dict[str,
     return results
 
 
-def bench_slam(world: str, laps: int, console: Console) -> dict[str, Any]:
+def bench_slam(world: str, laps: int, console: Console,
+               config: Path | None = None) -> dict[str, Any]:
     """Keyframe update time of the SLAM core alone, one core: the sensor stream of the world's
-    exploration recording fed `laps` times (stamps shifted), every keyframe timed."""
+    exploration recording fed `laps` times (stamps shifted), every keyframe timed; `config`'s
+    values replace the recording's."""
     import json
 
     import numpy as np
@@ -275,6 +277,10 @@ def bench_slam(world: str, laps: int, console: Console) -> dict[str, Any]:
 
     path = prior_of(world, console)
     cfg = recorded_config(path) or load_config(mission={"world": world})
+    if config is not None:
+        from vmnav.shared.config import with_file
+
+        cfg = with_file(cfg, config)
     sensors = [e for e in iter_envelopes(path) if e.topic in (topics.DVL, topics.IMU,
                                                               topics.SONAR)]
     duration = sensors[-1].stamp_ns + cfg.run.tick_ns
@@ -317,7 +323,11 @@ def bench_slam(world: str, laps: int, console: Console) -> dict[str, Any]:
         os.sched_setaffinity(0, cpus)
     ms = np.array(times) * 1e3
     map_ms = np.array(map_times) * 1e3
-    results: dict[str, Any] = {"world": world, "laps": laps, "keyframes": len(ms)}
+    from collections import Counter
+
+    results: dict[str, Any] = {"world": world, "laps": laps, "keyframes": len(ms),
+                               # the final graph's factors by kind: what the config put in it
+                               "factors": dict(Counter(f.kind for f in slam.backend.factors))}
     tick_kf = np.array([k for k, _ in ticks])
     tick_ms = np.array([w for _, w in ticks]) * 1e3
     table = Table("at", "upd med", "upd p99", "stage p99", "+st med", "+st p99", "map med",

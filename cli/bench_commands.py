@@ -117,6 +117,9 @@ def bench_slam(
     world: Annotated[str, typer.Option(callback=check_world, help="whose exploration to "
                                        "replay (explored first when missing)")] = "marina",
     laps: Annotated[int, typer.Option(min=1, help="times the sensor stream is fed")] = 3,
+    config: Annotated[Path | None, typer.Option(
+        help="TOML or JSON file whose values replace the exploration's recorded config (say "
+        "[slam] ahrs_bias_factors = true)" + dflt("none: the recorded config"))] = None,
     json_out: Annotated[bool, typer.Option("--json", help="print JSON")] = False,
 ) -> None:
     """SLAM time per keyframe on one core, median and p99 around 100, 500 and 1000 keyframes:
@@ -124,8 +127,12 @@ def bench_slam(
     (one per tick between keyframes), their sum per keyframe, and the map update."""
     from vmnav.cli.bench import bench_slam as run_bench
 
+    if config is not None:  # a bad file is an error before anything is explored
+        from vmnav.shared.config import load_config, with_file
+
+        with_file(load_config(), config)
     claim_priors([world])
-    results = run_bench(world, laps, console)
+    results = run_bench(world, laps, console, config)
     if json_out:
         print_json(results)
 

@@ -36,6 +36,22 @@ def test_bench_slam_explores_when_needed_and_times_keyframes(tmp_path):
     figures = json.loads(proc.stdout)  # stdout is the JSON alone
     assert figures["keyframes"] > 20
     assert (tmp_path / "recordings" / "explore-pool-0.mcap").exists()
+    assert "ahrs" not in figures["factors"]
+    assert figures["factors"]["odometry"] == figures["keyframes"] - 1
+    # --config replaces the recorded config: the AHRS factors, one per keyframe
+    ahrs = tmp_path / "ahrs.toml"
+    ahrs.write_text("[slam]\nahrs_bias_factors = true\n")
+    proc = subprocess.run([*VMNAV, "bench", "slam", "--world", str(pool), "--laps", "1",
+                           "--config", str(ahrs), "--json"], capture_output=True, text=True,
+                          timeout=600, cwd=tmp_path)
+    assert proc.returncode == 0, proc.stderr
+    with_ahrs = json.loads(proc.stdout)
+    assert with_ahrs["keyframes"] == figures["keyframes"]  # dead reckoning makes them
+    assert with_ahrs["factors"]["ahrs"] == with_ahrs["keyframes"]
+    ahrs.write_text("[slam]\nahrs_bias = true\n")
+    proc = subprocess.run([*VMNAV, "bench", "slam", "--world", str(pool), "--config", str(ahrs)],
+                          capture_output=True, text=True, timeout=600, cwd=tmp_path)
+    assert proc.returncode == 1 and "slam.ahrs_bias" in proc.stderr
 
 
 def test_bench_planner_times_utility_and_astar_per_replan(tmp_path):
