@@ -101,7 +101,7 @@ class Slam:
         self.loops = loops
         # the AHRS heading as factors, its bias a variable (slam.ahrs_bias_factors)
         self.ahrs_params = ahrs_params
-        self.ahrs = ahrs.AhrsAverage()
+        self.ahrs = ahrs.AhrsAverage() if ahrs_params is not None else None
         self.outputs = (topics.SLAM_POSE, *graph_feed.TOPICS, topics.SLAM_SCAN,
                         *occupancy_feed.TOPICS, topics.timing(name))
         self.backend = Backend()
@@ -246,9 +246,9 @@ class Slam:
     def _ahrs_factors(self, kf: Keyframe, prev: Keyframe | None) -> None:
         """Keyframe `kf`'s AHRS heading and bias link, with slam.ahrs_bias_factors
         (services/slam/ahrs.py); its bias starts where the previous one's estimate is."""
-        heading = self.ahrs.take(kf.stamp_ns)
-        if self.ahrs_params is None:
+        if self.ahrs is None or self.ahrs_params is None:
             return
+        heading = self.ahrs.take(kf.stamp_ns)
         self.backend.add_bias(kf.key, 0.0 if prev is None else self.backend.bias(prev.key))
         for f in ahrs.factors(self.ahrs_params, kf.key, kf.stamp_ns,
                               None if prev is None else (prev.key, prev.stamp_ns), heading):
@@ -407,7 +407,8 @@ class Slam:
             elif env.topic == topics.IMU:
                 m = env.decode()
                 self.dr.on_imu(m.yaw_rad, m.yaw_rate_radps)
-                self.ahrs.on_imu(env.stamp_ns, m.yaw_rad, m.yaw_rate_radps)
+                if self.ahrs is not None:
+                    self.ahrs.on_imu(env.stamp_ns, m.yaw_rad, m.yaw_rate_radps)
             elif env.topic == topics.SONAR:
                 self._on_sonar(env, out)
         if len(self.keyframes) == keyframes:
